@@ -1,0 +1,152 @@
+"""MPPI planning in the latent space of a TD-MPC2 world model (all environments in one batched call)."""
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch as th
+import torch.nn.functional as F
+
+from sb3_tdmpc.common.distributional import two_hot_inv
+from sb3_tdmpc.common.world_model import WorldModel
+
+
+@dataclass
+class MPPIConfig:
+    """
+    Settings of the MPPI planner.
+
+    :param horizon: planning horizon H
+    :param iterations: MPPI iterations
+    :param num_samples: action sequences per iteration (policy-prior ones included)
+    :param num_elites: sequences used to refit the sampling distribution
+    :param num_pi_trajs: sequences that come from rolling out the policy prior
+    :param temperature: weight of the value in the elite scores ``exp(temperature * (v - v_max))``
+    :param min_std: lower bound of the sampling std
+    :param max_std: upper bound (and initial value) of the sampling std
+    :param discount: discount of the value estimate
+    :param episodic: cut the value estimate at predicted terminations
+    """
+
+    horizon: int = 3
+    iterations: int = 6
+    num_samples: int = 512
+    num_elites: int = 64
+    num_pi_trajs: int = 24
+    temperature: float = 0.5
+    min_std: float = 0.05
+    max_std: float = 2.0
+    discount: float = 0.99
+    episodic: bool = False
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.iterations < 1:
+            raise ValueError(f"horizon={self.horizon} and iterations={self.iterations} must both be >= 1.")
+        if not 0 <= self.num_pi_trajs < self.num_samples:
+            raise ValueError(
+                f"num_pi_trajs={self.num_pi_trajs} must be in [0, num_samples={self.num_samples}): "
+                "at least one sequence has to be sampled from the MPPI distribution."
+            )
+        if not 1 <= self.num_elites <= self.num_samples:
+            raise ValueError(f"num_elites={self.num_elites} must be between 1 and num_samples={self.num_samples}.")
+        if not 0 < self.min_std <= self.max_std:
+            raise ValueError(f"Need 0 < min_std ({self.min_std}) <= max_std ({self.max_std}).")
+
+
+class Plan(NamedTuple):
+    """Result of planning for a batch of environments."""
+
+    action: th.Tensor  # action to execute, in [-1, 1], (n_envs, action_dim)
+    warm_start_mean: th.Tensor  # final mean shifted by one step, for the next call, (n_envs, horizon, action_dim)
+    mean: th.Tensor  # final mean of the first action, (n_envs, action_dim)
+    std: th.Tensor  # final std of the first action, (n_envs, action_dim)
+
+
+def estimate_value(
+    model: WorldModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, generator: th.Generator | None = None
+) -> th.Tensor:
+    """
+    Value of action sequences: ``sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H))``, stopped after a
+    predicted termination when episodic.
+
+    :param model: world model
+    :param z: start latents (N, latent_dim)
+    :param actions: action sequences (H, N, action_dim)
+    :param config: planner settings (discount, episodic)
+    :param generator: random generator (policy sample, Q heads)
+    :return: values (N, 1)
+    """
+    value = th.zeros(z.shape[0], 1, device=z.device, dtype=z.dtype)
+    alive = th.ones_like(value)
+    discount = 1.0
+    for action in actions.unbind(0):
+        reward = two_hot_inv(model.reward(z, action), model.bins)
+        z = model.next(z, action)
+        value = value + discount * alive * reward
+        discount *= config.discount
+        if config.episodic:
+            # A termination logit above 0 means p(termination) > 0.5.
+            alive = alive * (model.termination(z) <= 0).to(z.dtype)
+    terminal_action = model.pi(z, generator).action
+    return value + discount * alive * model.Q(z, terminal_action, "avg", generator=generator)
+
+
+@th.no_grad()
+def plan(
+    model: WorldModel,
+    z: th.Tensor,
+    warm_start_mean: th.Tensor,
+    config: MPPIConfig,
+    explore: bool,
+    generator: th.Generator | None = None,
+) -> Plan:
+    """
+    MPPI (TD-MPC2, Alg. 1): sample sequences around the mean (plus policy-prior rollouts), score them with the world
+    model, refit mean/std to the elites weighted by ``exp(temperature * (v - v_max))``; then execute the first action
+    of one elite drawn by its weight.
+
+    :param model: world model
+    :param z: latent state of each environment (n_envs, latent_dim)
+    :param warm_start_mean: initial mean of each environment (n_envs, horizon, action_dim), zeros at episode start
+    :param config: planner settings
+    :param explore: add ``std[0] * N(0, 1)`` exploration noise to the executed action (training)
+    :param generator: random generator (None: global RNG)
+    :return: the plan
+    """
+    n_envs, action_dim = z.shape[0], model.action_dim
+    horizon, num_samples, num_pi = config.horizon, config.num_samples, config.num_pi_trajs
+
+    def randn(*shape: int) -> th.Tensor:
+        return th.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
+
+    # Sequences laid out (H, n_envs, num_samples, A); the first num_pi of each env come from the policy prior.
+    actions = th.empty(horizon, n_envs, num_samples, action_dim, device=z.device, dtype=z.dtype)
+    if num_pi > 0:
+        z_pi = z.repeat_interleave(num_pi, dim=0)
+        for t in range(horizon):
+            pi_action = model.pi(z_pi, generator).action
+            actions[t, :, :num_pi] = pi_action.view(n_envs, num_pi, action_dim)
+            if t < horizon - 1:
+                z_pi = model.next(z_pi, pi_action)
+
+    z_samples = z.repeat_interleave(num_samples, dim=0)
+    mean = warm_start_mean.transpose(0, 1).to(z.dtype)  # (H, n_envs, A)
+    std = th.full_like(mean, config.max_std)
+    for _ in range(config.iterations):
+        noise = randn(horizon, n_envs, num_samples - num_pi, action_dim)
+        actions[:, :, num_pi:] = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1, 1)
+        value = estimate_value(model, z_samples, actions.view(horizon, -1, action_dim), config, generator)
+        value = value.view(n_envs, num_samples).nan_to_num(0.0)
+        elite_value, elite_index = value.topk(config.num_elites, dim=1)
+        elite_actions = actions.gather(2, elite_index[None, :, :, None].expand(horizon, -1, -1, action_dim))
+        # softmax(temperature * v) == exp(temperature * (v - v_max)) / sum(...)
+        elite_weight = F.softmax(config.temperature * elite_value, dim=1)  # (n_envs, num_elites)
+        weight = elite_weight[None, :, :, None]
+        mean = (weight * elite_actions).sum(dim=2)
+        std = (weight * (elite_actions - mean.unsqueeze(2)).pow(2)).sum(dim=2).sqrt().clamp(config.min_std, config.max_std)
+
+    chosen = th.multinomial(elite_weight, 1, generator=generator)  # (n_envs, 1)
+    action = elite_actions[0].gather(1, chosen[:, :, None].expand(-1, -1, action_dim)).squeeze(1)
+    if explore:
+        action = action + std[0] * randn(n_envs, action_dim)
+    next_warm_start = th.cat([mean[1:], th.zeros_like(mean[:1])]).transpose(0, 1)
+    return Plan(action=action.clamp(-1, 1), warm_start_mean=next_warm_start, mean=mean[0], std=std[0])

@@ -1,0 +1,203 @@
+"""The TD-MPC2 world model: encoder, latent dynamics, reward, termination, policy prior and Q-ensemble."""
+
+import copy
+import math
+from typing import Literal, NamedTuple
+
+import torch as th
+from torch import nn
+
+from sb3_tdmpc.common.distributional import two_hot_inv
+from sb3_tdmpc.common.layers import EnsembleLinear, QEnsemble, SimNorm, mlp
+
+QReturnType = Literal["min", "avg", "all"]
+
+
+class PolicySample(NamedTuple):
+    """A reparameterised sample of the policy prior with what its losses need."""
+
+    action: th.Tensor  # tanh-squashed sample, (..., action_dim)
+    mean: th.Tensor  # tanh of the Gaussian mean, (..., action_dim)
+    log_std: th.Tensor  # (..., action_dim)
+    scaled_entropy: th.Tensor  # -(Gaussian log-prob before tanh) * action_dim, (..., 1)
+    entropy: th.Tensor  # -(log-prob of the squashed sample), (..., 1)
+
+
+class WorldModel(nn.Module):
+    """
+    TD-MPC2's implicit, decoder-free world model (Hansen et al., 2024). Every MLP is made of
+    ``Linear -> LayerNorm -> Mish`` blocks; latents are SimNorm-normalised.
+
+    :param encoder: network mapping (preprocessed) observations to ``encoder_out_dim`` features; the world model
+        adds the SimNorm output block to ``latent_dim``
+    :param encoder_out_dim: feature size produced by ``encoder``
+    :param action_dim: action dimension
+    :param latent_dim: latent state size
+    :param mlp_dim: hidden width of dynamics, reward, termination, policy prior and Q heads
+    :param num_q: number of Q heads (at least 2)
+    :param dropout: dropout after the first Q layer
+    :param simnorm_dim: SimNorm group size (must divide ``latent_dim``)
+    :param num_bins: bins of the reward and value distributions
+    :param vmin: lowest bin (symlog space)
+    :param vmax: highest bin (symlog space)
+    :param episodic: build the termination head
+    :param log_std_min: lower bound of the policy prior log-std
+    :param log_std_max: upper bound of the policy prior log-std
+    """
+
+    def __init__(
+        self,
+        encoder: nn.Module,
+        encoder_out_dim: int,
+        action_dim: int,
+        latent_dim: int = 512,
+        mlp_dim: int = 512,
+        num_q: int = 5,
+        dropout: float = 0.01,
+        simnorm_dim: int = 8,
+        num_bins: int = 101,
+        vmin: float = -10.0,
+        vmax: float = 10.0,
+        episodic: bool = False,
+        log_std_min: float = -10.0,
+        log_std_max: float = 2.0,
+    ):
+        super().__init__()
+        if num_q < 2:
+            raise ValueError(f"num_q={num_q}: TD-MPC2 needs at least 2 Q heads (targets use the min of 2 random heads).")
+        if latent_dim % simnorm_dim != 0:
+            raise ValueError(f"latent_dim={latent_dim} must be a multiple of simnorm_dim={simnorm_dim}.")
+        if num_bins < 2:
+            raise ValueError(f"num_bins={num_bins}: the distributional heads need at least 2 bins.")
+        self.action_dim = action_dim
+        self.latent_dim = latent_dim
+        self.num_q = num_q
+        self.num_bins = num_bins
+        self.vmin = vmin
+        self.vmax = vmax
+        self.episodic = episodic
+        self.log_std_min = log_std_min
+        self.log_std_max = log_std_max
+        hidden = [mlp_dim, mlp_dim]
+        self.encoder = nn.Sequential(encoder, mlp(encoder_out_dim, [], latent_dim, output_activation=SimNorm(simnorm_dim)))
+        self.dynamics = mlp(latent_dim + action_dim, hidden, latent_dim, output_activation=SimNorm(simnorm_dim))
+        self.reward_head = mlp(latent_dim + action_dim, hidden, num_bins)
+        self.termination_head = mlp(latent_dim, hidden, 1) if episodic else None
+        self.policy_prior = mlp(latent_dim, hidden, 2 * action_dim)
+        self.q_ensemble = QEnsemble(num_q, latent_dim + action_dim, hidden, num_bins, dropout)
+        self.register_buffer("bins", th.linspace(vmin, vmax, num_bins))
+        # Running 5-95 percentile range of Q, used to scale the policy objective (S in the paper).
+        self.register_buffer("q_scale", th.ones(1))
+        self._init_weights()
+        self.target_q = copy.deepcopy(self.q_ensemble).requires_grad_(False)
+
+    def _init_weights(self) -> None:
+        """Truncated normal (std 0.02) weights, zero biases, zero last layer of the reward and Q heads."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear | EnsembleLinear):
+                nn.init.trunc_normal_(module.weight, std=0.02)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        nn.init.zeros_(self.reward_head[-1].weight)
+        nn.init.zeros_(self.q_ensemble.output_linear.weight)
+
+    def train(self, mode: bool = True) -> "WorldModel":
+        super().train(mode)
+        # The target Q-ensemble never uses dropout.
+        self.target_q.train(False)
+        return self
+
+    def encode(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """
+        :param obs: preprocessed observations (..., *obs_shape) or a dict of them
+        :return: latent states (..., latent_dim)
+        """
+        return self.encoder(obs)
+
+    def next(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """Latent dynamics ``d(z, a)``."""
+        return self.dynamics(th.cat([z, action], dim=-1))
+
+    def reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """Reward logits ``R(z, a)``, shape (..., num_bins)."""
+        return self.reward_head(th.cat([z, action], dim=-1))
+
+    def termination(self, z: th.Tensor) -> th.Tensor:
+        """Termination logit of a (predicted) latent state, shape (..., 1)."""
+        if self.termination_head is None:
+            raise RuntimeError("This world model has no termination head (episodic=False).")
+        return self.termination_head(z)
+
+    def pi(self, z: th.Tensor, generator: th.Generator | None = None) -> PolicySample:
+        """
+        Sample the tanh-squashed Gaussian policy prior.
+
+        :param z: latent states (..., latent_dim)
+        :param generator: random generator for the Gaussian noise (None: global RNG)
+        :return: the sample and its statistics
+        """
+        mean, raw_log_std = self.policy_prior(z).chunk(2, dim=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (th.tanh(raw_log_std) + 1)
+        eps = th.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        gaussian_log_prob = (-0.5 * eps.pow(2) - log_std).sum(-1, keepdim=True) - 0.5 * math.log(2 * math.pi) * self.action_dim
+        action = th.tanh(mean + eps * log_std.exp())
+        squashed_log_prob = gaussian_log_prob - th.log(th.relu(1 - action.pow(2)) + 1e-6).sum(-1, keepdim=True)
+        return PolicySample(
+            action=action,
+            mean=th.tanh(mean),
+            log_std=log_std,
+            scaled_entropy=-gaussian_log_prob * self.action_dim,
+            entropy=-squashed_log_prob,
+        )
+
+    def Q(  # noqa: N802 (the paper's name)
+        self,
+        z: th.Tensor,
+        action: th.Tensor,
+        return_type: QReturnType = "min",
+        target: bool = False,
+        detach: bool = False,
+        generator: th.Generator | None = None,
+    ) -> th.Tensor:
+        """
+        Q-ensemble. ``"all"`` returns the logits of every head; ``"min"``/``"avg"`` evaluate only 2 random heads and
+        return the min/mean of their scalar values.
+
+        :param z: latent states (..., latent_dim)
+        :param action: actions (..., action_dim)
+        :param return_type: "min", "avg" or "all"
+        :param target: use the Polyak-averaged target heads
+        :param detach: no gradient to the Q parameters (the policy update)
+        :param generator: random generator choosing the 2 heads (None: global RNG)
+        :return: (..., 1) for min/avg, (num_q, ..., num_bins) logits for all
+        """
+        x = th.cat([z, action], dim=-1)
+        leading_shape = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        heads = self.target_q if target else self.q_ensemble
+        if return_type == "all":
+            return heads(x, detach=detach).view(self.num_q, *leading_shape, self.num_bins)
+        device = generator.device if generator is not None else x.device
+        members = th.randperm(self.num_q, generator=generator, device=device)[:2].to(x.device)
+        values = two_hot_inv(heads(x, members, detach), self.bins).view(2, *leading_shape, 1)
+        if return_type == "min":
+            return values.min(dim=0).values
+        if return_type == "avg":
+            return values.mean(dim=0)
+        raise ValueError(f"Unknown return_type {return_type!r}: use 'min', 'avg' or 'all'.")
+
+    @th.no_grad()
+    def soft_update_target_q(self, tau: float) -> None:
+        """Polyak update of the target Q heads: ``target <- (1 - tau) * target + tau * online``."""
+        th._foreach_lerp_(list(self.target_q.parameters()), list(self.q_ensemble.parameters()), tau)
+
+    @th.no_grad()
+    def update_q_scale(self, q: th.Tensor, tau: float) -> None:
+        """EMA of the 5-95 percentile range of ``q``, clamped to at least 1."""
+        percentiles = th.quantile(q.detach().float().flatten(), th.tensor([0.05, 0.95], device=q.device))
+        self.q_scale.lerp_((percentiles[1] - percentiles[0]).clamp(min=1.0).view(1), tau)
+
+    def world_model_parameters(self) -> list[nn.Parameter]:
+        """Parameters trained by the model loss (all but the policy prior and the target heads)."""
+        excluded = {id(p) for p in self.policy_prior.parameters()} | {id(p) for p in self.target_q.parameters()}
+        return [p for p in self.parameters() if id(p) not in excluded]

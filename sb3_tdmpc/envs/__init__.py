@@ -1,0 +1,186 @@
+"""
+Gymnasium ids for the TD-MPC2 paper's benchmark protocol.
+
+- ``dmc/<domain>-<task>-v0`` (``dmc/walker-walk-v0``, ``dmc/cup-catch-v0``, ``dmc/cartpole-balance-sparse-v0``):
+  DeepMind Control Suite through shimmy, Dict observation flattened to float32, action repeat 2,
+  500 agent steps (1000 simulator steps) per episode.
+- ``mw/<task>-v3`` (``mw/reach-v3``, ``mw/pick-place-v3``): Meta-World v3 MT1, goal observable,
+  action repeat 2, 100 agent steps per episode, ``info["is_success"]`` from ``info["success"]``.
+
+The task part of an id is the task name of the paper's results (``walker-walk``, ``mw-reach``),
+see :func:`paper_task_name`. Registering is cheap: dm_control and metaworld (``pip install sb3-tdmpc[envs]``)
+are only imported when an env is built.
+"""
+
+import re
+
+from gymnasium.envs.registration import register, registry
+
+from sb3_tdmpc.envs.wrappers import ActionRepeat, MetaWorldAdapter
+
+# Paper task name -> (dm_control domain, task): the paper's DMControl tasks that ship with dm_control.
+# All of them end after 1000 simulator steps (tested), i.e. 500 agent steps with action repeat 2.
+DMC_TASKS: dict[str, tuple[str, str]] = {
+    "acrobot-swingup": ("acrobot", "swingup"),
+    "cartpole-balance": ("cartpole", "balance"),
+    "cartpole-balance-sparse": ("cartpole", "balance_sparse"),
+    "cartpole-swingup": ("cartpole", "swingup"),
+    "cartpole-swingup-sparse": ("cartpole", "swingup_sparse"),
+    "cheetah-run": ("cheetah", "run"),
+    "cup-catch": ("ball_in_cup", "catch"),
+    "dog-run": ("dog", "run"),
+    "dog-stand": ("dog", "stand"),
+    "dog-trot": ("dog", "trot"),
+    "dog-walk": ("dog", "walk"),
+    "finger-spin": ("finger", "spin"),
+    "finger-turn-easy": ("finger", "turn_easy"),
+    "finger-turn-hard": ("finger", "turn_hard"),
+    "fish-swim": ("fish", "swim"),
+    "hopper-hop": ("hopper", "hop"),
+    "hopper-stand": ("hopper", "stand"),
+    "humanoid-run": ("humanoid", "run"),
+    "humanoid-stand": ("humanoid", "stand"),
+    "humanoid-walk": ("humanoid", "walk"),
+    "pendulum-swingup": ("pendulum", "swingup"),
+    "quadruped-run": ("quadruped", "run"),
+    "quadruped-walk": ("quadruped", "walk"),
+    "reacher-easy": ("reacher", "easy"),
+    "reacher-hard": ("reacher", "hard"),
+    "walker-run": ("walker", "run"),
+    "walker-stand": ("walker", "stand"),
+    "walker-walk": ("walker", "walk"),
+}
+
+# The 50 Meta-World v3 tasks (metaworld.env_dict.ALL_V3_ENVIRONMENTS, without the "-v3" suffix).
+METAWORLD_TASKS: tuple[str, ...] = (
+    "assembly",
+    "basketball",
+    "bin-picking",
+    "box-close",
+    "button-press",
+    "button-press-topdown",
+    "button-press-topdown-wall",
+    "button-press-wall",
+    "coffee-button",
+    "coffee-pull",
+    "coffee-push",
+    "dial-turn",
+    "disassemble",
+    "door-close",
+    "door-lock",
+    "door-open",
+    "door-unlock",
+    "drawer-close",
+    "drawer-open",
+    "faucet-close",
+    "faucet-open",
+    "hammer",
+    "hand-insert",
+    "handle-press",
+    "handle-press-side",
+    "handle-pull",
+    "handle-pull-side",
+    "lever-pull",
+    "peg-insert-side",
+    "peg-unplug-side",
+    "pick-out-of-hole",
+    "pick-place",
+    "pick-place-wall",
+    "plate-slide",
+    "plate-slide-back",
+    "plate-slide-back-side",
+    "plate-slide-side",
+    "push",
+    "push-back",
+    "push-wall",
+    "reach",
+    "reach-wall",
+    "shelf-place",
+    "soccer",
+    "stick-pull",
+    "stick-push",
+    "sweep",
+    "sweep-into",
+    "window-close",
+    "window-open",
+)
+
+DMC_EPISODE_STEPS = 500
+METAWORLD_EPISODE_STEPS = 100
+
+
+def dmc_id(task: str) -> str:
+    """
+    :param task: paper task name, e.g. ``"walker-walk"``
+    :return: the registered id, e.g. ``"dmc/walker-walk-v0"``
+    """
+    return f"dmc/{task}-v0"
+
+
+def metaworld_id(task: str) -> str:
+    """
+    :param task: Meta-World task name without version, e.g. ``"reach"``
+    :return: the registered id, e.g. ``"mw/reach-v3"``
+    """
+    return f"mw/{task}-v3"
+
+
+def registered_env_ids() -> list[str]:
+    """
+    :return: every id that :func:`register_envs` registers
+    """
+    return [dmc_id(task) for task in DMC_TASKS] + [metaworld_id(task) for task in METAWORLD_TASKS]
+
+
+def paper_task_name(env_id: str) -> str | None:
+    """
+    Name of the task in the published TD-MPC2 results (``<algo>/<task>.csv``).
+
+    :param env_id: a Gymnasium id, e.g. ``"dmc/walker-walk-v0"`` or ``"mw/reach-v3"``
+    :return: ``"walker-walk"``, ``"mw-reach"``, or None when the id is not one of ours
+    """
+    match = re.fullmatch(r"(dmc|mw)/(.+)-v\d+", env_id)
+    if match is None:
+        return None
+    suite, task = match.groups()
+    return task if suite == "dmc" else f"mw-{task}"
+
+
+def register_envs() -> None:
+    """
+    Register the ``dmc/...`` and ``mw/...`` ids in Gymnasium's registry.
+
+    Idempotent (ids already registered are left alone) and cheap: entry points are strings,
+    so neither dm_control nor metaworld is imported here.
+    """
+    for task, (domain, dm_task) in DMC_TASKS.items():
+        if dmc_id(task) not in registry:
+            register(
+                id=dmc_id(task),
+                entry_point="sb3_tdmpc.envs.dmc:make_dmc_env",
+                max_episode_steps=DMC_EPISODE_STEPS,
+                kwargs={"domain": domain, "task": dm_task},
+            )
+    for task in METAWORLD_TASKS:
+        if metaworld_id(task) not in registry:
+            register(
+                id=metaworld_id(task),
+                entry_point="sb3_tdmpc.envs.meta_world:make_metaworld_env",
+                max_episode_steps=METAWORLD_EPISODE_STEPS,
+                kwargs={"task": f"{task}-v3", "episode_steps": METAWORLD_EPISODE_STEPS},
+            )
+
+
+register_envs()
+
+__all__ = [
+    "DMC_TASKS",
+    "METAWORLD_TASKS",
+    "ActionRepeat",
+    "MetaWorldAdapter",
+    "dmc_id",
+    "metaworld_id",
+    "paper_task_name",
+    "register_envs",
+    "registered_env_ids",
+]

@@ -1,0 +1,56 @@
+"""DeepMind Control Suite tasks through shimmy, with the TD-MPC2 paper's protocol."""
+
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sb3_tdmpc.envs.wrappers import ActionRepeat
+
+INSTALL_HINT = "pip install sb3-tdmpc[envs]"
+
+
+def make_dmc_env(
+    domain: str,
+    task: str,
+    action_repeat: int = 2,
+    render_mode: str | None = None,
+    render_kwargs: dict[str, Any] | None = None,
+    task_kwargs: dict[str, Any] | None = None,
+) -> gym.Env:
+    """
+    Build a DMControl task: shimmy's Gymnasium env, ``action_repeat`` simulator steps per agent step,
+    the Dict observation flattened into one float32 vector (keys in the Dict space's order) and a float32
+    action space (like the Gymnasium MuJoCo tasks; dm_control declares float64).
+
+    The suite's own time limit (1000 simulator steps for the registered tasks) ends the episodes;
+    with action repeat 2 that is 500 agent steps, the ``max_episode_steps`` of the registered ids.
+
+    :param domain: dm_control domain name, e.g. ``"walker"`` or ``"ball_in_cup"``.
+    :param task: dm_control task name, e.g. ``"walk"`` or ``"swingup_sparse"``.
+    :param action_repeat: Simulator steps per agent step (rewards are summed).
+    :param render_mode: Gymnasium render mode (``"rgb_array"``, ``"human"``, ...); use ``MUJOCO_GL=egl`` headless.
+    :param render_kwargs: Passed to dm_control's ``physics.render`` (``width``, ``height``, ``camera_id``).
+    :param task_kwargs: Passed to ``dm_control.suite.load`` (e.g. ``{"random": 0}``).
+    :return: the wrapped environment
+    """
+    try:
+        from dm_control import suite
+        from shimmy.dm_control_compatibility import DmControlCompatibilityV0
+    except ImportError as error:
+        raise ModuleNotFoundError(
+            f"DMControl task {domain}-{task} needs dm_control and shimmy, which are not installed: {INSTALL_HINT}"
+        ) from error
+
+    dm_env = suite.load(domain_name=domain, task_name=task, task_kwargs=task_kwargs)
+    env: gym.Env = DmControlCompatibilityV0(dm_env, render_mode=render_mode, render_kwargs=render_kwargs)
+    env = ActionRepeat(env, action_repeat)
+    env = gym.wrappers.FlattenObservation(env)
+    assert isinstance(env.observation_space, spaces.Box) and isinstance(env.action_space, spaces.Box)
+    float32_obs_space = spaces.Box(-np.inf, np.inf, shape=env.observation_space.shape, dtype=np.float32)
+    env = gym.wrappers.TransformObservation(env, partial(np.asarray, dtype=np.float32), float32_obs_space)
+    low, high = env.action_space.low, env.action_space.high
+    float32_action_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+    return gym.wrappers.TransformAction(env, partial(np.asarray, dtype=np.float64), float32_action_space)

@@ -1,0 +1,287 @@
+"""TD-MPC2 policies: the world model plus MPPI planning behind SB3's ``predict`` interface."""
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+
+from sb3_tdmpc.common.encoders import StateEncoder
+from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
+from sb3_tdmpc.common.world_model import WorldModel
+
+# enc_dim / mlp_dim / latent_dim / num_enc_layers / num_q of the published model sizes (millions of parameters).
+MODEL_SIZES: dict[int, dict[str, int]] = {
+    1: dict(enc_dim=256, mlp_dim=384, latent_dim=128, num_enc_layers=2, num_q=2),
+    5: dict(enc_dim=256, mlp_dim=512, latent_dim=512, num_enc_layers=2, num_q=5),
+    19: dict(enc_dim=1024, mlp_dim=1024, latent_dim=768, num_enc_layers=3, num_q=5),
+    48: dict(enc_dim=1792, mlp_dim=1792, latent_dim=768, num_enc_layers=4, num_q=5),
+    317: dict(enc_dim=4096, mlp_dim=4096, latent_dim=1376, num_enc_layers=5, num_q=8),
+}
+
+
+def _check_observation_space(observation_space: spaces.Space, policy_name: str) -> None:
+    """Raise a clear error for observation spaces the policy cannot encode."""
+    if policy_name == "MultiInputPolicy":
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(f"TDMPC2 'MultiInputPolicy' needs a Dict observation space, got {observation_space}: use 'MlpPolicy'.")
+        for key, space in observation_space.spaces.items():
+            if not isinstance(space, spaces.Box) or is_image_space(space, check_channels=False):
+                raise ValueError(
+                    f"TDMPC2 'MultiInputPolicy' supports Dict observations of non-image Box entries; entry {key!r} is {space}."
+                )
+        return
+    if isinstance(observation_space, spaces.Dict):
+        raise ValueError(f"TDMPC2 'MlpPolicy' cannot encode Dict observations ({observation_space}): use 'MultiInputPolicy'.")
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(f"TDMPC2 needs Box observations, got {observation_space}.")
+    if is_image_space(observation_space, check_channels=False):
+        raise ValueError(
+            f"TDMPC2 'MlpPolicy' got image observations {observation_space}; pixel observations are not supported yet: "
+            "use state observations (or flatten them yourself into a float Box)."
+        )
+
+
+class TDMPC2Policy(BasePolicy):
+    """
+    TD-MPC2 policy: a :class:`WorldModel` and MPPI planning over it. ``predict`` plans; the state it returns is the
+    warm-start mean of every environment (n_envs, horizon, action_dim), reset to zeros where ``episode_start`` is true.
+
+    :param observation_space: observation space (flat Box)
+    :param action_space: bounded Box action space
+    :param lr_schedule: learning rate schedule (the algorithm's ``learning_rate``)
+    :param model_size: published size in millions of parameters: 1, 5, 19, 48 or 317
+    :param latent_dim: override of the size's latent dimension
+    :param mlp_dim: override of the size's hidden width
+    :param enc_dim: override of the size's encoder width
+    :param num_enc_layers: override of the size's encoder depth
+    :param num_q: override of the size's number of Q heads
+    :param dropout: dropout after the first Q layer
+    :param simnorm_dim: SimNorm group size
+    :param num_bins: bins of the reward and value distributions
+    :param vmin: lowest bin (symlog space)
+    :param vmax: highest bin (symlog space)
+    :param log_std_min: lower bound of the policy prior log-std
+    :param log_std_max: upper bound of the policy prior log-std
+    :param episodic: build the termination head (set by the algorithm)
+    :param enc_lr_scale: learning-rate multiplier of the encoder (set by the algorithm)
+    :param normalize_images: unused (no pixel encoder yet), kept for SB3's policy interface
+    :param optimizer_class: optimizer of the world model and of the policy prior
+    :param optimizer_kwargs: extra arguments of the world-model optimizer
+    :param pi_optimizer_kwargs: extra arguments of the policy-prior optimizer (default ``eps=1e-5``)
+    """
+
+    policy_name: ClassVar[str] = "MlpPolicy"
+    world_model: WorldModel
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        model_size: int = 5,
+        latent_dim: int | None = None,
+        mlp_dim: int | None = None,
+        enc_dim: int | None = None,
+        num_enc_layers: int | None = None,
+        num_q: int | None = None,
+        dropout: float = 0.01,
+        simnorm_dim: int = 8,
+        num_bins: int = 101,
+        vmin: float = -10.0,
+        vmax: float = 10.0,
+        log_std_min: float = -10.0,
+        log_std_max: float = 2.0,
+        episodic: bool = False,
+        enc_lr_scale: float = 0.3,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        pi_optimizer_kwargs: dict[str, Any] | None = None,
+    ):
+        if model_size not in MODEL_SIZES:
+            raise ValueError(f"model_size={model_size} is not a published TD-MPC2 size: choose one of {sorted(MODEL_SIZES)}.")
+        _check_observation_space(observation_space, self.policy_name)
+        super().__init__(
+            observation_space,
+            action_space,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,
+        )
+        overrides = dict(latent_dim=latent_dim, mlp_dim=mlp_dim, enc_dim=enc_dim, num_enc_layers=num_enc_layers, num_q=num_q)
+        architecture = {**MODEL_SIZES[model_size], **{k: v for k, v in overrides.items() if v is not None}}
+        self.model_size = model_size
+        self.latent_dim = architecture["latent_dim"]
+        self.mlp_dim = architecture["mlp_dim"]
+        self.enc_dim = architecture["enc_dim"]
+        self.num_enc_layers = architecture["num_enc_layers"]
+        self.num_q = architecture["num_q"]
+        self.dropout = dropout
+        self.simnorm_dim = simnorm_dim
+        self.num_bins = num_bins
+        self.vmin = vmin
+        self.vmax = vmax
+        self.log_std_min = log_std_min
+        self.log_std_max = log_std_max
+        self.episodic = episodic
+        self.enc_lr_scale = enc_lr_scale
+        self.pi_optimizer_kwargs = {"eps": 1e-5} if pi_optimizer_kwargs is None else pi_optimizer_kwargs
+        self.planner_config = MPPIConfig()
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        encoder = StateEncoder(self.observation_space, self.enc_dim, self.num_enc_layers)  # type: ignore[arg-type]
+        self.world_model = WorldModel(
+            encoder,
+            encoder.out_dim,
+            action_dim=int(np.prod(self.action_space.shape)),  # type: ignore[arg-type]
+            latent_dim=self.latent_dim,
+            mlp_dim=self.mlp_dim,
+            num_q=self.num_q,
+            dropout=self.dropout,
+            simnorm_dim=self.simnorm_dim,
+            num_bins=self.num_bins,
+            vmin=self.vmin,
+            vmax=self.vmax,
+            episodic=self.episodic,
+            log_std_min=self.log_std_min,
+            log_std_max=self.log_std_max,
+        )
+        learning_rate = lr_schedule(1)
+        model = self.world_model
+        encoder_params = list(model.encoder.parameters())
+        encoder_ids = {id(p) for p in encoder_params}
+        other_params = [p for p in model.world_model_parameters() if id(p) not in encoder_ids]
+        # "lr_scale" is kept in each param group so that learning-rate schedules preserve the encoder's lower rate.
+        self.optimizer = self.optimizer_class(
+            [
+                {"params": encoder_params, "lr": learning_rate * self.enc_lr_scale, "lr_scale": self.enc_lr_scale},
+                {"params": other_params, "lr": learning_rate, "lr_scale": 1.0},
+            ],
+            lr=learning_rate,
+            **self.optimizer_kwargs,
+        )
+        self.pi_optimizer = self.optimizer_class(
+            [{"params": list(model.policy_prior.parameters()), "lr": learning_rate, "lr_scale": 1.0}],
+            lr=learning_rate,
+            **self.pi_optimizer_kwargs,
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            lr_schedule=self._dummy_schedule,
+            model_size=self.model_size,
+            latent_dim=self.latent_dim,
+            mlp_dim=self.mlp_dim,
+            enc_dim=self.enc_dim,
+            num_enc_layers=self.num_enc_layers,
+            num_q=self.num_q,
+            dropout=self.dropout,
+            simnorm_dim=self.simnorm_dim,
+            num_bins=self.num_bins,
+            vmin=self.vmin,
+            vmax=self.vmax,
+            log_std_min=self.log_std_min,
+            log_std_max=self.log_std_max,
+            episodic=self.episodic,
+            enc_lr_scale=self.enc_lr_scale,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+            pi_optimizer_kwargs=self.pi_optimizer_kwargs,
+        )
+        return data
+
+    def preprocess(self, obs: PyTorchObs) -> PyTorchObs:
+        """Observations as float tensors, the way SB3 preprocesses them."""
+        return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)  # type: ignore[return-value]
+
+    def plan(self, obs: PyTorchObs, warm_start_mean: th.Tensor, explore: bool, deterministic: bool = False) -> Plan:
+        """
+        Plan one action per environment.
+
+        :param obs: batched observations as tensors on the policy's device
+        :param warm_start_mean: (n_envs, horizon, action_dim) initial MPPI mean, in [-1, 1]
+        :param explore: add the planner's exploration noise (training)
+        :param deterministic: plan with a fixed random stream, so the same observation and state give the same action
+        :return: the plan; actions in [-1, 1]
+        """
+        generator = None
+        if deterministic:
+            generator = th.Generator(device=self.device)
+            generator.manual_seed(0)
+        z = self.world_model.encode(self.preprocess(obs))
+        return plan(self.world_model, z, warm_start_mean.to(self.device), self.planner_config, explore, generator)
+
+    def initial_state(self, n_envs: int) -> np.ndarray:
+        """Warm-start means of ``n_envs`` environments at episode start (zeros)."""
+        return np.zeros((n_envs, self.planner_config.horizon, self.world_model.action_dim), dtype=np.float32)
+
+    def _warm_start_from_state(self, state: Any, n_envs: int, episode_start: np.ndarray | None) -> th.Tensor:
+        """Validate the ``state`` passed to ``predict`` and zero the rows of environments that start an episode."""
+        expected = (n_envs, self.planner_config.horizon, self.world_model.action_dim)
+        if state is None:
+            warm_start = self.initial_state(n_envs)
+        else:
+            warm_start = np.array(state, dtype=np.float32)
+            if warm_start.shape != expected:
+                raise ValueError(
+                    f"TDMPC2 predict: state has shape {np.shape(state)}, expected {expected} (n_envs, horizon, action_dim): "
+                    "pass back the state returned by the previous predict call, or None at the start."
+                )
+        if episode_start is not None:
+            warm_start[np.asarray(episode_start, dtype=bool).reshape(-1)] = 0.0
+        return th.as_tensor(warm_start, device=self.device)
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Plan actions with MPPI.
+
+        :param observation: observation(s), single or batched
+        :param state: warm-start means returned by the previous call (None at the start)
+        :param episode_start: which environments start a new episode (their warm start is reset)
+        :param deterministic: evaluation mode: no exploration noise and a fixed random stream
+        :return: actions in the action space's bounds, and the next state (n_envs, horizon, action_dim)
+        """
+        self.set_training_mode(False)
+        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
+            raise ValueError(
+                "predict() got an (obs, info) tuple: pass the observation only (Gymnasium's reset returns obs, info)."
+            )
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        first = next(iter(obs_tensor.values())) if isinstance(obs_tensor, dict) else obs_tensor
+        warm_start = self._warm_start_from_state(state, first.shape[0], episode_start)
+        result = self.plan(obs_tensor, warm_start, explore=not deterministic, deterministic=deterministic)
+        actions = self.unscale_action(result.action.cpu().numpy().reshape(-1, *self.action_space.shape))  # type: ignore[misc]
+        if not vectorized_env:
+            actions = actions.squeeze(axis=0)
+        return actions, result.warm_start_mean.cpu().numpy()
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        first = next(iter(observation.values())) if isinstance(observation, dict) else observation
+        warm_start = th.zeros(first.shape[0], self.planner_config.horizon, self.world_model.action_dim, device=self.device)
+        return self.plan(observation, warm_start, explore=not deterministic, deterministic=deterministic).action
+
+    def forward(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._predict(observation, deterministic)
+
+
+class TDMPC2MultiInputPolicy(TDMPC2Policy):
+    """TD-MPC2 policy for Dict observations of vectors (flattened and concatenated in sorted key order)."""
+
+    policy_name: ClassVar[str] = "MultiInputPolicy"
+
+
+MlpPolicy = TDMPC2Policy
+MultiInputPolicy = TDMPC2MultiInputPolicy

@@ -1,0 +1,490 @@
+"""TD-MPC2 (and its TD-M(PC)^2 policy constraint) as a Stable-Baselines3 off-policy algorithm."""
+
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.distributional import soft_ce
+from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length
+from sb3_tdmpc.common.planner import MPPIConfig
+from sb3_tdmpc.tdmpc2.policies import MlpPolicy, MultiInputPolicy, TDMPC2Policy
+
+SelfTDMPC2 = TypeVar("SelfTDMPC2", bound="TDMPC2")
+
+
+class TDMPC2(OffPolicyAlgorithm):
+    """
+    TD-MPC2: Scalable, Robust World Models for Continuous Control (Hansen, Su and Wang, ICLR 2024).
+    Paper: https://arxiv.org/abs/2310.16828 ; official code: https://github.com/nicklashansen/tdmpc2
+    With ``policy_constraint=True``, the policy prior is also kept close to the planner's action distribution as in
+    TD-M(PC)^2 (Lin et al., 2025, https://arxiv.org/abs/2502.03550).
+
+    :param policy: policy to use ("MlpPolicy" or "MultiInputPolicy")
+    :param env: environment to learn from (Gymnasium env, VecEnv or registered id)
+    :param learning_rate: learning rate of both optimizers (the encoder uses ``enc_lr_scale`` times it); may be a schedule
+    :param buffer_size: replay buffer size (transitions, all envs together)
+    :param learning_starts: random-action seed steps before learning, then that many updates in one burst;
+        "auto" = ``max(1000, 5 * episode_length)``
+    :param batch_size: sub-trajectories per update
+    :param tau: Polyak coefficient of the target Q heads, also the EMA rate of the Q scale
+    :param gamma: discount; "auto" = ``clip((T/5 - 1) / (T/5), 0.95, 0.995)`` from the episode length T
+    :param train_freq: update the model every ``train_freq`` steps (or ``(n, "episode")``)
+    :param gradient_steps: updates per rollout (-1: as many as env steps collected)
+    :param horizon: planning horizon and length of the training sub-trajectories
+    :param rho: temporal weight ``rho^t`` of the losses along the sub-trajectory
+    :param consistency_coef: weight of the latent consistency loss
+    :param reward_coef: weight of the reward loss
+    :param value_coef: weight of the value loss
+    :param termination_coef: weight of the termination loss (episodic tasks)
+    :param entropy_coef: weight of the policy prior's scaled entropy
+    :param enc_lr_scale: learning-rate multiplier of the encoder
+    :param grad_clip_norm: max gradient norm of both updates
+    :param episodic: learn a termination head and cut planned returns at predicted terminations;
+        "auto" = True unless the env id is known to end only by time limit (DMControl, Meta-World, Pendulum...)
+    :param iterations: MPPI iterations; "auto" = 6, plus 2 when the action dimension is at least 20
+    :param num_samples: action sequences per MPPI iteration
+    :param num_elites: elite sequences that refit the MPPI distribution
+    :param num_pi_trajs: sequences (among ``num_samples``) rolled out with the policy prior
+    :param temperature: MPPI temperature of the elite weights ``exp(temperature * (v - v_max))``
+    :param min_std: lower bound of the MPPI std
+    :param max_std: upper bound and initial value of the MPPI std
+    :param policy_constraint: TD-M(PC)^2: add ``-beta * log N(pi_sample; planner mean, planner std)`` to the policy loss
+    :param prior_coef: TD-M(PC)^2 coefficient; ``beta = prior_coef * action_dim / 61``
+    :param constraint_q_scale_threshold: the constraint is active once the Q scale exceeds this value
+    :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
+    :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space)
+    :param replay_buffer_kwargs: extra arguments of the replay buffer
+    :param policy_kwargs: architecture: ``model_size`` (1, 5, 19, 48, 317) and overrides
+        (``latent_dim``, ``mlp_dim``, ``enc_dim``, ``num_enc_layers``, ``num_q``, ``dropout``, ``simnorm_dim``,
+        ``num_bins``, ``vmin``, ``vmax``)
+    :param stats_window_size: window size of the rollout logging
+    :param tensorboard_log: log location for tensorboard (None: no logging)
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: seed of the pseudo-random generators
+    :param device: device ("cpu", "cuda", "auto")
+    :param _init_setup_model: whether to build the network at creation
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: TDMPC2Policy
+    replay_buffer: SequenceReplayBuffer | DictSequenceReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[TDMPC2Policy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int | str = "auto",
+        batch_size: int = 256,
+        tau: float = 0.01,
+        gamma: float | str = "auto",
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        horizon: int = 3,
+        rho: float = 0.5,
+        consistency_coef: float = 20.0,
+        reward_coef: float = 0.1,
+        value_coef: float = 0.1,
+        termination_coef: float = 1.0,
+        entropy_coef: float = 1e-4,
+        enc_lr_scale: float = 0.3,
+        grad_clip_norm: float = 20.0,
+        episodic: bool | str = "auto",
+        iterations: int | str = "auto",
+        num_samples: int = 512,
+        num_elites: int = 64,
+        num_pi_trajs: int = 24,
+        temperature: float = 0.5,
+        min_std: float = 0.05,
+        max_std: float = 2.0,
+        policy_constraint: bool = False,
+        prior_coef: float = 1.0,
+        constraint_q_scale_threshold: float = 2.0,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            0,  # resolved from `learning_starts` in _setup_model
+            batch_size,
+            tau,
+            0.99,  # resolved from `gamma` in _setup_model
+            train_freq,
+            gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            # copies: SB3 keeps (and TDMPC2 completes) these dicts, the caller's must not change
+            replay_buffer_kwargs=dict(replay_buffer_kwargs or {}),
+            policy_kwargs=dict(policy_kwargs or {}),
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            support_multi_env=True,
+        )
+        self.learning_starts_setting = learning_starts
+        self.gamma_setting = gamma
+        self.episodic_setting = episodic
+        self.iterations_setting = iterations
+        self.episodic = False
+        self.iterations = 6
+        self.horizon = horizon
+        self.rho = rho
+        self.consistency_coef = consistency_coef
+        self.reward_coef = reward_coef
+        self.value_coef = value_coef
+        self.termination_coef = termination_coef
+        self.entropy_coef = entropy_coef
+        self.enc_lr_scale = enc_lr_scale
+        self.grad_clip_norm = grad_clip_norm
+        self.num_samples = num_samples
+        self.num_elites = num_elites
+        self.num_pi_trajs = num_pi_trajs
+        self.temperature = temperature
+        self.min_std = min_std
+        self.max_std = max_std
+        self.policy_constraint = policy_constraint
+        self.prior_coef = prior_coef
+        self.constraint_q_scale_threshold = constraint_q_scale_threshold
+        # Burst of `learning_starts` updates at the end of the seed phase (done once per model).
+        self.seed_updates_done = False
+        self._warm_start_mean: np.ndarray | None = None
+        self._last_planner_stats: tuple[np.ndarray, np.ndarray] | None = None
+        self._plan_times_ms: list[float] = []
+        if _init_setup_model:
+            self._setup_model()
+
+    def _check_settings(self) -> None:
+        """Clear errors for unsupported spaces and impossible settings."""
+        # SB3 itself refuses Box spaces without finite bounds (TD-MPC2 plans in [-1, 1] and rescales).
+        if self.action_space is not None and not isinstance(self.action_space, spaces.Box):
+            raise ValueError(f"TDMPC2 only supports continuous Box action spaces, got {self.action_space}.")
+        if self.horizon < 1:
+            raise ValueError(f"horizon={self.horizon} must be >= 1.")
+        if not 0 < self.rho <= 1:
+            raise ValueError(f"rho={self.rho} must be in (0, 1].")
+        for name in ("gamma_setting", "learning_starts_setting", "iterations_setting"):
+            value = getattr(self, name)
+            if isinstance(value, str) and value != "auto":
+                raise ValueError(f"{name.removesuffix('_setting')}={value!r}: use 'auto' or a number.")
+        if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
+            raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
+
+    def _resolve_settings(self) -> None:
+        """
+        Derive gamma, learning_starts, episodic and iterations from the environment. Called from ``_setup_model`` so
+        that ``load()`` (which rebuilds with ``_init_setup_model=False``) resolves them too; without an env, the
+        loaded values are kept.
+        """
+        if self.env is not None:
+            needs_length = "auto" in (self.gamma_setting, self.learning_starts_setting)
+            length = episode_length(self.env) if needs_length else 0
+            if self.gamma_setting == "auto":
+                self.gamma = discount_from_episode_length(length)
+            if self.learning_starts_setting == "auto":
+                self.learning_starts = max(1000, 5 * length)
+            if self.episodic_setting == "auto":
+                self.episodic = can_terminate(self.env)
+        if self.gamma_setting != "auto":
+            self.gamma = float(self.gamma_setting)
+        if self.learning_starts_setting != "auto":
+            self.learning_starts = int(self.learning_starts_setting)
+        if self.episodic_setting != "auto":
+            self.episodic = bool(self.episodic_setting)
+        if self.iterations_setting == "auto":
+            action_dim = int(np.prod(self.action_space.shape))  # type: ignore[union-attr]
+            self.iterations = 6 + 2 * (action_dim >= 20)
+        else:
+            self.iterations = int(self.iterations_setting)
+
+    def planner_config(self) -> MPPIConfig:
+        """The MPPI settings of this model."""
+        return MPPIConfig(
+            horizon=self.horizon,
+            iterations=self.iterations,
+            num_samples=self.num_samples,
+            num_elites=self.num_elites,
+            num_pi_trajs=self.num_pi_trajs,
+            temperature=self.temperature,
+            min_std=self.min_std,
+            max_std=self.max_std,
+            discount=self.gamma,
+            episodic=self.episodic,
+        )
+
+    def _setup_model(self) -> None:
+        self._check_settings()
+        self._resolve_settings()
+        planner_config = self.planner_config()  # validates the planning settings before anything is built
+        if self.replay_buffer_class is None:
+            dict_obs = isinstance(self.observation_space, spaces.Dict)
+            self.replay_buffer_class = DictSequenceReplayBuffer if dict_obs else SequenceReplayBuffer
+        if self.replay_buffer_kwargs.get("horizon", self.horizon) != self.horizon:
+            raise ValueError(
+                f"replay_buffer_kwargs['horizon']={self.replay_buffer_kwargs['horizon']} differs from horizon={self.horizon}."
+            )
+        self.replay_buffer_kwargs["horizon"] = self.horizon
+        for name in ("episodic", "enc_lr_scale"):
+            if self.policy_kwargs.get(name, getattr(self, name)) != getattr(self, name):
+                raise ValueError(f"Set {name} on TDMPC2 itself, not in policy_kwargs.")
+            self.policy_kwargs[name] = getattr(self, name)
+        super()._setup_model()
+        self.policy.planner_config = planner_config
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ):  # noqa: ANN206 (same as SB3)
+        # Planning settings may have been changed on the model since it was built.
+        self.policy.planner_config = self.planner_config()
+        if (reset_num_timesteps or self._last_obs is None) and self.replay_buffer is not None:
+            # The env is about to be reset: the episode stored last must not run into the next one.
+            self.replay_buffer.truncate_last_episodes()
+            self._warm_start_mean = None
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Plan actions with MPPI (see :meth:`TDMPC2Policy.predict`).
+
+        :param observation: observation(s)
+        :param state: warm-start means returned by the previous call (None at the start)
+        :param episode_start: which environments start a new episode
+        :param deterministic: evaluation action (no exploration noise, fixed random stream)
+        :return: actions and the next state
+        """
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: ActionNoise | None = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Random actions during the seed phase, then MPPI with exploration noise, carrying the warm start per env."""
+        if self.num_timesteps < learning_starts:
+            buffer_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
+            self._last_planner_stats = None
+        else:
+            start = time.perf_counter()
+            obs_tensor, _ = self.policy.obs_to_tensor(self._last_obs)  # type: ignore[arg-type]
+            self.policy.set_training_mode(False)
+            warm_start = self.policy._warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
+            result = self.policy.plan(obs_tensor, warm_start, explore=True)
+            buffer_action = result.action.cpu().numpy()
+            self._warm_start_mean = result.warm_start_mean.cpu().numpy()
+            self._last_planner_stats = (result.mean.cpu().numpy(), result.std.cpu().numpy())
+            self._plan_times_ms.append(1000 * (time.perf_counter() - start))
+        if action_noise is not None:
+            buffer_action = np.clip(buffer_action + action_noise(), -1, 1)
+        return self.policy.unscale_action(buffer_action), buffer_action
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if self._last_planner_stats is not None:
+            self.replay_buffer.set_last_planner_stats(*self._last_planner_stats)
+        # SB3 only tracks episode starts for on-policy algorithms; the planner's warm start needs them.
+        self._last_episode_starts = dones
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        """Apply the learning-rate schedule, keeping each param group's ``lr_scale`` (the encoder's 0.3)."""
+        learning_rate = self.lr_schedule(self._current_progress_remaining)
+        self.logger.record("train/learning_rate", learning_rate)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate * group.get("lr_scale", 1.0)
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        if not self.replay_buffer.can_sample():
+            return
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.policy.optimizer, self.policy.pi_optimizer])
+        if not self.seed_updates_done:
+            # TD-MPC2 pretrains on the seed data with as many updates as seed steps.
+            gradient_steps = max(gradient_steps, self.learning_starts)
+            self.seed_updates_done = True
+        metrics: list[dict[str, th.Tensor]] = []
+        start = time.perf_counter()
+        for _ in range(gradient_steps):
+            batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            metrics.append(self._update(batch))
+            self._n_updates += 1
+        elapsed_ms = 1000 * (time.perf_counter() - start)
+        self.policy.set_training_mode(False)
+
+        names = list(metrics[0])
+        means = th.stack([th.stack([m[name] for m in metrics]).mean() for name in names]).cpu().numpy()
+        for name, value in zip(names, means):
+            self.logger.record(f"train/{name}", float(value))
+        self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
+        self.logger.record("train/update_time_ms", elapsed_ms / gradient_steps)
+        if self._plan_times_ms:
+            self.logger.record("train/plan_time_ms", float(np.mean(self._plan_times_ms)))
+            self._plan_times_ms.clear()
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _raise_if_not_finite(self, values: dict[str, th.Tensor]) -> None:
+        """Stop before an optimizer step would write NaN/inf into the parameters."""
+        stacked = th.stack([v.detach().float() for v in values.values()])
+        if bool(th.isfinite(stacked).all()):
+            return
+        bad = [f"{name}={value.item()}" for name, value in values.items() if not th.isfinite(value).all()]
+        raise FloatingPointError(
+            f"TDMPC2: non-finite {', '.join(bad)} at update {self._n_updates} (env step {self.num_timesteps}); the "
+            "parameters were not updated by this step. Check the observations/rewards for NaN or huge values "
+            "(VecNormalize or VecCheckNan help), or lower learning_rate."
+        )
+
+    def _update(self, batch: Any) -> dict[str, th.Tensor]:
+        """One TD-MPC2 update: world model (consistency, reward, value, termination), policy prior, target Q."""
+        model = self.policy.world_model
+        obs = self.policy.preprocess(batch.observations)
+        actions, rewards, terminations = batch.actions.float(), batch.rewards.float(), batch.terminations.float()
+        horizon = actions.shape[0]
+        rho_weights = self.rho ** th.arange(horizon + 1, device=self.device, dtype=th.float32)
+
+        with th.no_grad():
+            next_obs = {k: v[1:] for k, v in obs.items()} if isinstance(obs, dict) else obs[1:]
+            next_z = model.encode(next_obs)
+            next_action = model.pi(next_z).action
+            td_target = rewards + self.gamma * (1 - terminations) * model.Q(next_z, next_action, "min", target=True)
+
+        first_obs = {k: v[0] for k, v in obs.items()} if isinstance(obs, dict) else obs[0]
+        z = model.encode(first_obs)
+        latents = [z]
+        consistency_loss = th.zeros((), device=self.device)
+        for t in range(horizon):
+            z = model.next(z, actions[t])
+            consistency_loss = consistency_loss + rho_weights[t] * F.mse_loss(z, next_z[t])
+            latents.append(z)
+        zs = th.stack(latents)  # (H+1, B, latent)
+
+        num_bins, vmin, vmax = model.num_bins, model.vmin, model.vmax
+        reward_ce = soft_ce(model.reward(zs[:-1], actions), rewards, num_bins, vmin, vmax)  # (H, B, 1)
+        value_ce = soft_ce(model.Q(zs[:-1], actions, "all"), td_target.unsqueeze(0), num_bins, vmin, vmax)
+        losses = {
+            "consistency_loss": consistency_loss / horizon,
+            "reward_loss": (reward_ce.mean(dim=(1, 2)) * rho_weights[:-1]).mean(),
+            "value_loss": (value_ce.mean(dim=(0, 2, 3)) * rho_weights[:-1]).mean(),
+        }
+        total_loss = (
+            self.consistency_coef * losses["consistency_loss"]
+            + self.reward_coef * losses["reward_loss"]
+            + self.value_coef * losses["value_loss"]
+        )
+        if self.episodic:
+            losses["termination_loss"] = F.binary_cross_entropy_with_logits(model.termination(zs[1:]), terminations)
+            total_loss = total_loss + self.termination_coef * losses["termination_loss"]
+        losses["total_loss"] = total_loss
+        self._raise_if_not_finite(losses)
+        self.policy.optimizer.zero_grad(set_to_none=True)
+        total_loss.backward()
+        grad_norm = th.nn.utils.clip_grad_norm_(model.world_model_parameters(), self.grad_clip_norm)
+        self._raise_if_not_finite({"grad_norm": grad_norm})
+        self.policy.optimizer.step()
+
+        policy_metrics = self._update_policy_prior(zs.detach(), batch, rho_weights)
+        model.soft_update_target_q(self.tau)
+        return {**{k: v.detach() for k, v in losses.items()}, "grad_norm": grad_norm.detach(), **policy_metrics}
+
+    def _update_policy_prior(self, zs: th.Tensor, batch: Any, rho_weights: th.Tensor) -> dict[str, th.Tensor]:
+        """
+        Maximise ``Q_avg(z, pi(z)) / S + entropy_coef * scaled_entropy`` over the detached latents (Q parameters
+        detached), plus the TD-M(PC)^2 constraint ``-beta * log N(pi_sample; planner mean, planner std)``.
+        """
+        model = self.policy.world_model
+        sample = model.pi(zs)
+        q_value = model.Q(zs, sample.action, "avg", detach=True)  # (H+1, B, 1)
+        model.update_q_scale(q_value[0], self.tau)
+        q_scale = model.q_scale.clamp(min=1.0)
+        objective = self.entropy_coef * sample.scaled_entropy + q_value / q_scale
+        pi_loss = (-objective.mean(dim=(1, 2)) * rho_weights).mean()
+        metrics = {"pi_objective_loss": pi_loss.detach(), "pi_entropy": sample.entropy.mean().detach()}
+        if self.policy_constraint:
+            horizon = batch.planner_means.shape[0]
+            planner = th.distributions.Normal(batch.planner_means.float(), batch.planner_stds.float().clamp(min=self.min_std))
+            log_likelihood = planner.log_prob(sample.action[:horizon]).sum(-1)  # (H, B)
+            constraint_loss = (-log_likelihood.mean(dim=1) * rho_weights[:horizon]).mean()
+            beta = self.prior_coef * model.action_dim / 61
+            active = (model.q_scale > self.constraint_q_scale_threshold).float().squeeze()
+            pi_loss = pi_loss + active * beta * constraint_loss
+            metrics["policy_constraint_loss"] = constraint_loss.detach()
+            metrics["policy_constraint_active"] = active.detach()
+        metrics["pi_loss"] = pi_loss.detach()
+        self._raise_if_not_finite({"pi_loss": pi_loss})
+        self.policy.pi_optimizer.zero_grad(set_to_none=True)
+        pi_loss.backward()
+        pi_grad_norm = th.nn.utils.clip_grad_norm_(model.policy_prior.parameters(), self.grad_clip_norm)
+        self._raise_if_not_finite({"pi_grad_norm": pi_grad_norm})
+        self.policy.pi_optimizer.step()
+        metrics["pi_grad_norm"] = pi_grad_norm.detach()
+        return metrics
+
+    def learn(
+        self: SelfTDMPC2,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "TDMPC2",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfTDMPC2:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_warm_start_mean", "_last_planner_stats", "_plan_times_ms"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer", "policy.pi_optimizer"], []

@@ -1,0 +1,172 @@
+"""
+Plumbing shared by ``python -m sb3_tdmpc.train``, ``enjoy`` and ``compare``: this package's algorithms
+registered into RL Baselines3 Zoo next to the zoo's own, our env ids registered, and the default
+``-conf`` pointed at the yml files shipped in ``sb3_tdmpc/zoo_hyperparams/``.
+
+Hyperparameter search (``-optimize``) uses :func:`sample_tdmpc2_params`. To spread one search over several
+machines, give every worker the same Optuna storage and study name; each worker runs its own trials and
+the sampler sees all of them::
+
+    # once: a database every machine can reach (PostgreSQL needs `pip install psycopg2-binary`)
+    createdb tdmpc2_optuna
+    # on each machine (or several times per machine, e.g. one per GPU):
+    python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/walker-walk-v0 -optimize \\
+        --storage postgresql://user:password@db-host:5432/tdmpc2_optuna --study-name tdmpc2-walker-walk \\
+        --n-trials 10 -n 200000 --n-evaluations 4 --sampler tpe --pruner median
+    # optional global cap over all workers: --max-total-trials 40
+
+``--storage`` also accepts any SQLAlchemy URL (``mysql://...``, ``sqlite:///optuna.db`` for one machine) and a
+``*.log`` path, which the zoo opens as an Optuna journal file (works on a shared NFS folder without a
+database server). Train with the best trial, or any trial, of a finished study::
+
+    python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/walker-walk-v0 \\
+        --storage postgresql://user:password@db-host:5432/tdmpc2_optuna --study-name tdmpc2-walker-walk --trial-id 7
+"""
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import optuna
+from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+from rl_zoo3.utils import ALGOS
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_tdmpc.envs import register_envs
+
+HYPERPARAMS_DIR = Path(__file__).parent / "zoo_hyperparams"
+DEFAULT_ALGO = "tdmpc2"
+
+# Packages whose import registers env ids the yml files use (e.g. FetchReach-v4), imported on demand.
+OPTIONAL_ENV_PACKAGES = ("gymnasium_robotics",)
+
+
+def convert_tdmpc2_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
+    """
+    Turn the values an Optuna trial sampled into TDMPC2 keyword arguments (the zoo's ``HYPERPARAMS_CONVERTER``,
+    also used by ``--trial-id``).
+
+    :param sampled_params: ``trial.params``
+    :return: keyword arguments for ``TDMPC2``
+    """
+    hyperparams = dict(sampled_params)
+    model_size = hyperparams.pop("model_size", None)
+    if model_size is not None:
+        hyperparams["policy_kwargs"] = dict(model_size=model_size)
+    return hyperparams
+
+
+def sample_tdmpc2_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Optuna sampler for TDMPC2, around the published defaults (which are meant to work on every task).
+
+    Samples the learning rate, batch size, planning horizon, number of MPPI samples, model size (1M/5M/19M
+    parameters), entropy bonus and the temporal weight ``rho``. See the module docstring for distributed search.
+
+    :param trial: the Optuna trial
+    :param n_actions: action dimension (unused, part of the zoo's sampler signature)
+    :param n_envs: number of training envs (unused)
+    :param additional_args: the zoo's extra arguments (unused)
+    :return: keyword arguments for ``TDMPC2``
+    """
+    trial.suggest_float("learning_rate", 1e-4, 1e-3, log=True)
+    trial.suggest_categorical("batch_size", [128, 256, 512])
+    trial.suggest_int("horizon", 2, 5)
+    trial.suggest_categorical("num_samples", [256, 512, 1024])
+    trial.suggest_categorical("model_size", [1, 5, 19])
+    trial.suggest_float("entropy_coef", 1e-5, 1e-3, log=True)
+    trial.suggest_float("rho", 0.4, 0.9)
+    return convert_tdmpc2_params(trial.params)
+
+
+SAMPLERS = {"tdmpc2": sample_tdmpc2_params}
+CONVERTERS = {"tdmpc2": convert_tdmpc2_params}
+
+
+def package_algorithms() -> dict[str, type[BaseAlgorithm]]:
+    """
+    :return: every SB3 algorithm exported by ``sb3_tdmpc`` (``__all__``), keyed by lower-case class name
+    """
+    import sb3_tdmpc
+
+    algorithms = {}
+    for name in getattr(sb3_tdmpc, "__all__", ()):
+        obj = getattr(sb3_tdmpc, name, None)
+        if isinstance(obj, type) and issubclass(obj, BaseAlgorithm):
+            algorithms[name.lower()] = obj
+    return algorithms
+
+
+def register_zoo() -> None:
+    """
+    Register our env ids, and our algorithms (with their Optuna samplers) in ``rl_zoo3.utils.ALGOS``.
+    Idempotent; must run before the zoo builds its argument parser (``--algo`` choices).
+    """
+    register_envs()
+    for name, algorithm in package_algorithms().items():
+        ALGOS[name] = algorithm
+        if name in SAMPLERS:
+            HYPERPARAMS_SAMPLER[name] = SAMPLERS[name]
+            HYPERPARAMS_CONVERTER[name] = CONVERTERS[name]
+
+
+def packaged_conf_file(algo: str) -> Path | None:
+    """
+    :param algo: zoo algorithm name, e.g. ``"tdmpc2"``
+    :return: the yml shipped with this package for ``algo``, or None (then the zoo's own yml is used)
+    """
+    path = HYPERPARAMS_DIR / f"{algo}.yml"
+    return path if path.is_file() else None
+
+
+def import_env_package_for(env_id: str) -> None:
+    """
+    Import the optional package that registers ``env_id`` when it is not registered yet
+    (Gymnasium-Robotics for ``FetchReach-v4``...), so it works without ``--gym-packages``.
+
+    :param env_id: the ``--env`` value
+    """
+    for package in OPTIONAL_ENV_PACKAGES:
+        if env_id in gym.registry:
+            return
+        try:
+            __import__(package)
+        except ImportError:
+            continue
+
+
+def zoo_argv(argv: list[str], *, conf: bool = True, folder: str | None = None) -> list[str]:
+    """
+    Complete a zoo command line with this package's defaults, leaving every explicit flag alone:
+    ``--algo tdmpc2``, ``--conf-file <packaged yml of the algo>`` (when ``conf``), ``--folder <folder>`` (when given).
+
+    Registers our algorithms and envs, and the env package the ``--env`` value needs.
+
+    :param argv: command line arguments without the program name
+    :param conf: add the packaged ``--conf-file`` (train) or not (enjoy)
+    :param folder: default ``--folder`` (enjoy)
+    :return: the completed argument list
+    """
+    register_zoo()
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--algo")
+    parser.add_argument("--env")
+    parser.add_argument("-conf", "--conf-file")
+    parser.add_argument("-f", "--folder")
+    known, _ = parser.parse_known_args(argv)
+
+    completed = list(argv)
+    algo = known.algo
+    if algo is None:
+        algo = DEFAULT_ALGO
+        completed += ["--algo", algo]
+    if known.env is not None:
+        import_env_package_for(known.env)
+    if conf and known.conf_file is None:
+        conf_file = packaged_conf_file(algo)
+        if conf_file is not None:
+            completed += ["--conf-file", str(conf_file)]
+    if folder is not None and known.folder is None:
+        completed += ["--folder", folder]
+    return completed

@@ -1,0 +1,121 @@
+"""End-to-end runs of TDMPC2 on real environments, as in SB3's tests/test_run.py."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.utils import get_linear_fn
+
+from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from tests.conftest import DictObsEnv, small_kwargs
+
+
+def test_learn_pendulum_updates_parameters():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs())
+    before = [p.detach().clone() for p in model.policy.world_model.parameters()]
+    model.learn(120)
+    assert model.num_timesteps == 120
+    assert isinstance(model.replay_buffer, SequenceReplayBuffer)
+    # seed burst (50 updates) + one update per env step after learning_starts
+    assert model._n_updates == 50 + (120 - 51)
+    changed = [not np.allclose(b, p.detach()) for b, p in zip(before, model.policy.world_model.parameters())]
+    assert any(changed)
+    # Pendulum: T=200 -> gamma = 39/40; never terminates -> no termination head
+    assert model.gamma == pytest.approx(0.975)
+    assert model.episodic is False and model.policy.world_model.termination_head is None
+
+
+def test_auto_settings_from_episode_length():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts="auto", iterations="auto"))
+    assert model.learning_starts == 1000  # max(1000, 5 * 200)
+    assert model.iterations == 6
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", gamma=0.9, **small_kwargs(iterations="auto"))
+    assert model.gamma == 0.9 and model.policy.planner_config.discount == 0.9
+
+
+def test_episodic_env_trains_termination_head():
+    model = TDMPC2("MlpPolicy", "InvertedPendulum-v5", seed=1, **small_kwargs(learning_starts=60))
+    assert model.episodic is True
+    assert model.policy.world_model.termination_head is not None
+    model.learn(100)
+    assert "train/termination_loss" in model.logger.name_to_value
+    # The window-ending terminations reach the loss: InvertedPendulum falls quickly under random actions.
+    assert model.replay_buffer.dones[: model.replay_buffer.pos].sum() > 0
+
+
+def test_episodic_can_be_forced_off():
+    model = TDMPC2("MlpPolicy", "InvertedPendulum-v5", episodic=False, **small_kwargs())
+    assert model.policy.world_model.termination_head is None
+    model.learn(60)
+    assert "train/termination_loss" not in model.logger.name_to_value
+
+
+@pytest.mark.parametrize("train_freq", [2, (1, "episode"), (3, "step")])
+def test_train_freq(train_freq):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", train_freq=train_freq, **small_kwargs())
+    model.learn(260)
+    assert model._n_updates > 50
+
+
+def test_multi_env_gradient_steps_all():
+    env = make_vec_env("Pendulum-v1", n_envs=3, seed=0)
+    model = TDMPC2("MlpPolicy", env, gradient_steps=-1, **small_kwargs(learning_starts=30))
+    model.learn(90)
+    assert model.num_timesteps == 90
+    assert model.replay_buffer.n_envs == 3
+    # burst of 30 updates at the first train call, then 3 (one per env step) per rollout
+    assert model._n_updates == 30 + 3 * (90 // 3 - 10 - 1)
+
+
+def test_dict_observations_multi_input_policy():
+    model = TDMPC2("MultiInputPolicy", DictObsEnv(), seed=0, **small_kwargs(learning_starts=30))
+    assert isinstance(model.replay_buffer, DictSequenceReplayBuffer)
+    model.learn(60)
+    obs, _ = DictObsEnv().reset(seed=0)
+    action, state = model.predict(obs, deterministic=True)
+    assert action.shape == (2,)
+    assert -1 <= action[0] <= 1 and 0 <= action[1] <= 2
+
+
+def test_policy_constraint_and_schedule_and_noise():
+    model = TDMPC2(
+        "MlpPolicy",
+        "Pendulum-v1",
+        policy_constraint=True,
+        learning_rate=get_linear_fn(1e-3, 1e-4, 1.0),
+        action_noise=NormalActionNoise(np.zeros(1), 0.1 * np.ones(1)),
+        constraint_q_scale_threshold=0.0,
+        **small_kwargs(),
+    )
+    model.learn(70)
+    logged = model.logger.name_to_value
+    assert "train/policy_constraint_loss" in logged
+    assert logged["train/policy_constraint_active"] == 1.0
+    # the encoder keeps its 0.3 learning-rate scale under a schedule
+    encoder_group, other_group = model.policy.optimizer.param_groups
+    assert encoder_group["lr"] == pytest.approx(0.3 * other_group["lr"])
+    assert other_group["lr"] < 1e-3
+
+
+def test_planner_statistics_stored_with_transitions():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=20))
+    model.learn(40)
+    buffer = model.replay_buffer
+    seed_rows = slice(0, 20)
+    np.testing.assert_allclose(buffer.planner_stds[seed_rows], buffer.random_action_std)
+    planned_stds = buffer.planner_stds[20:40]
+    assert np.all(planned_stds <= model.max_std + 1e-6) and np.all(planned_stds >= model.min_std - 1e-6)
+    assert not np.allclose(planned_stds, buffer.random_action_std)
+
+
+def test_gym_env_is_wrapped_and_asymmetric_bounds():
+    env = gym.make("Pendulum-v1")
+    env = gym.wrappers.RescaleAction(env, min_action=np.array([0.0]), max_action=np.array([3.0]))
+    model = TDMPC2("MlpPolicy", env, **small_kwargs())
+    model.learn(60)
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        action, _ = model.predict(obs)
+        assert 0.0 <= action[0] <= 3.0
