@@ -24,7 +24,7 @@ class DiscreteActionEnv(gym.Env):
 
 
 def test_discrete_action_space():
-    with pytest.raises(ValueError, match="Box action spaces.*Discrete"):
+    with pytest.raises(ValueError, match=r"Box action spaces.*Discrete"):
         TDMPC2("MlpPolicy", DiscreteActionEnv(), **small_kwargs())
 
 
@@ -96,7 +96,7 @@ def test_non_finite_loss_stops_and_keeps_saved_model(tmp_path):
     model.replay_buffer.rewards[:] = np.nan
     with pytest.raises(FloatingPointError, match=r"non-finite .*loss.* at update \d+ \(env step \d+\)"):
         model.learn(10, callback=checkpoint, reset_num_timesteps=False)
-    for b, p in zip(before, model.policy.parameters()):
+    for b, p in zip(before, model.policy.parameters(), strict=True):
         assert np.array_equal(b.numpy(), p.detach().numpy()), "a non-finite update must not touch the parameters"
     assert os.path.getmtime(saved) == saved_mtime
     TDMPC2.load(saved)  # the last saved model is intact

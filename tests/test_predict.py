@@ -66,7 +66,7 @@ def test_state_is_the_shifted_mean_and_reset_by_episode_start(model):
 
 def test_evaluate_policy_keeps_state_per_env(model):
     env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
-    mean_reward, std_reward = evaluate_policy(model, env, n_eval_episodes=2, deterministic=True)
+    mean_reward, _std_reward = evaluate_policy(model, env, n_eval_episodes=2, deterministic=True)
     assert np.isfinite(mean_reward) and mean_reward < 0  # Pendulum rewards are negative
 
 

@@ -20,7 +20,7 @@ def test_learn_pendulum_updates_parameters():
     assert isinstance(model.replay_buffer, SequenceReplayBuffer)
     # seed burst (50 updates) + one update per env step after learning_starts
     assert model._n_updates == 50 + (120 - 51)
-    changed = [not np.allclose(b, p.detach()) for b, p in zip(before, model.policy.world_model.parameters())]
+    changed = [not np.allclose(b, p.detach()) for b, p in zip(before, model.policy.world_model.parameters(), strict=True)]
     assert any(changed)
     # Pendulum: T=200 -> gamma = 39/40; never terminates -> no termination head
     assert model.gamma == pytest.approx(0.975)
@@ -74,7 +74,7 @@ def test_dict_observations_multi_input_policy():
     assert isinstance(model.replay_buffer, DictSequenceReplayBuffer)
     model.learn(60)
     obs, _ = DictObsEnv().reset(seed=0)
-    action, state = model.predict(obs, deterministic=True)
+    action, _state = model.predict(obs, deterministic=True)
     assert action.shape == (2,)
     assert -1 <= action[0] <= 1 and 0 <= action[1] <= 2
 

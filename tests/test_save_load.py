@@ -34,7 +34,7 @@ def test_same_deterministic_actions_after_load(trained):
 def test_everything_that_matters_is_restored(trained):
     model, path = trained
     loaded = TDMPC2.load(path)
-    for (name, p), q in zip(model.policy.state_dict().items(), loaded.policy.state_dict().values()):
+    for (name, p), q in zip(model.policy.state_dict().items(), loaded.policy.state_dict().values(), strict=True):
         assert th.equal(p, q), name
     assert loaded.policy.world_model.q_scale.item() == model.policy.world_model.q_scale.item() == 2.5
     for optimizer in ("optimizer", "pi_optimizer"):
@@ -57,7 +57,7 @@ def test_learning_continues_after_load(trained):
     assert loaded.num_timesteps == model.num_timesteps + 60
     # no second seed burst: one update per step, the replay buffer starts empty -> skipped until a window exists
     assert loaded._n_updates - model._n_updates <= 60
-    assert any(not th.equal(b, p) for b, p in zip(before, loaded.policy.world_model.parameters()))
+    assert any(not th.equal(b, p) for b, p in zip(before, loaded.policy.world_model.parameters(), strict=True))
 
 
 def test_replay_buffer_round_trip(trained, tmp_path):
@@ -93,4 +93,6 @@ def test_policy_save_load(trained, tmp_path):
     policy = type(model.policy).load(tmp_path / "policy.pt")
     obs = np.zeros((2, 3), np.float32)
     policy.planner_config = model.policy.planner_config
-    np.testing.assert_allclose(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6)
+    np.testing.assert_allclose(
+        policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6
+    )

@@ -22,7 +22,7 @@ NON_TERMINATING_ID_PREFIXES = (
 )
 
 
-def _first_spec(env: VecEnv):  # noqa: ANN202 (gymnasium EnvSpec or None)
+def _first_spec(env: VecEnv):
     try:
         return env.get_attr("spec", indices=[0])[0]
     except AttributeError:

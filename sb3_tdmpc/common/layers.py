@@ -155,7 +155,7 @@ class QEnsemble(nn.Module):
         :param detach: evaluate with the parameters detached (gradients only flow to ``x``)
         :return: logits (heads, N, num_bins)
         """
-        for i, (linear, norm) in enumerate(zip(self.hidden_linears, self.hidden_norms)):
+        for i, (linear, norm) in enumerate(zip(self.hidden_linears, self.hidden_norms, strict=True)):
             x = linear(x, members, detach)
             if i == 0 and self.dropout > 0:
                 x = F.dropout(x, self.dropout, self.training)

@@ -150,7 +150,7 @@ class WorldModel(nn.Module):
             entropy=-squashed_log_prob,
         )
 
-    def Q(  # noqa: N802 (the paper's name)
+    def Q(
         self,
         z: th.Tensor,
         action: th.Tensor,

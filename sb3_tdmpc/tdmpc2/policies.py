@@ -27,7 +27,9 @@ def _check_observation_space(observation_space: spaces.Space, policy_name: str) 
     """Raise a clear error for observation spaces the policy cannot encode."""
     if policy_name == "MultiInputPolicy":
         if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(f"TDMPC2 'MultiInputPolicy' needs a Dict observation space, got {observation_space}: use 'MlpPolicy'.")
+            raise ValueError(
+                f"TDMPC2 'MultiInputPolicy' needs a Dict observation space, got {observation_space}: use 'MlpPolicy'."
+            )
         for key, space in observation_space.spaces.items():
             if not isinstance(space, spaces.Box) or is_image_space(space, check_channels=False):
                 raise ValueError(

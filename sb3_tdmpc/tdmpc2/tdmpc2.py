@@ -265,7 +265,7 @@ class TDMPC2(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         tb_log_name: str = "run",
         progress_bar: bool = False,
-    ):  # noqa: ANN206 (same as SB3)
+    ):
         # Planning settings may have been changed on the model since it was built.
         self.policy.planner_config = self.planner_config()
         if (reset_num_timesteps or self._last_obs is None) and self.replay_buffer is not None:
@@ -359,7 +359,7 @@ class TDMPC2(OffPolicyAlgorithm):
 
         names = list(metrics[0])
         means = th.stack([th.stack([m[name] for m in metrics]).mean() for name in names]).cpu().numpy()
-        for name, value in zip(names, means):
+        for name, value in zip(names, means, strict=True):
             self.logger.record(f"train/{name}", float(value))
         self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
         self.logger.record("train/update_time_ms", elapsed_ms / gradient_steps)
