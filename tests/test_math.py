@@ -1,0 +1,238 @@
+"""The math of TD-MPC2 pinned against straightforward reference computations on fixed inputs."""
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+import torch.nn.functional as F
+
+from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.distributional import soft_ce, symexp, symlog, two_hot, two_hot_inv
+from sb3_tdmpc.common.env_util import discount_from_episode_length
+from sb3_tdmpc.common.layers import QEnsemble, SimNorm
+from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
+from sb3_tdmpc.common.world_model import PolicySample
+from tests.conftest import small_kwargs
+
+BINS = th.linspace(-10, 10, 101)
+
+
+def test_symlog_symexp_inverse():
+    x = th.tensor([-1e4, -3.0, -1e-3, 0.0, 0.5, 7.0, 1e4])
+    th.testing.assert_close(symexp(symlog(x)), x, rtol=1e-5, atol=1e-6)
+    assert symlog(th.tensor(math.e - 1)).item() == pytest.approx(1.0)
+
+
+def test_two_hot_expectation_and_clamping():
+    x = th.tensor([[0.0], [1.0], [-3.5], [123.0], [1e9], [-1e9]])
+    target = two_hot(x, 101, -10.0, 10.0)
+    th.testing.assert_close(target.sum(-1), th.ones(6))
+    assert (target > 0).sum(-1).max() <= 2
+    expected = symlog(x).clamp(-10, 10).squeeze(-1)
+    th.testing.assert_close(target @ BINS, expected, rtol=1e-5, atol=1e-5)
+    # two_hot_inv of log(two_hot) recovers the (clamped) value
+    th.testing.assert_close(two_hot_inv(th.log(target + 1e-12), BINS).squeeze(-1), symexp(expected), rtol=1e-3, atol=1e-3)
+
+
+def test_soft_ce_is_cross_entropy_with_two_hot_target():
+    logits = th.randn(4, 101)
+    target = th.tensor([[0.3], [-2.0], [50.0], [0.0]])
+    expected = -(two_hot(target, 101, -10, 10) * th.log_softmax(logits, -1)).sum(-1, keepdim=True)
+    th.testing.assert_close(soft_ce(logits, target, 101, -10, 10), expected)
+    # minimised by the two-hot distribution itself: equals its entropy
+    probs = two_hot(target, 101, -10, 10)
+    best = soft_ce(th.log(probs + 1e-12), target, 101, -10, 10)
+    assert th.all(best <= soft_ce(logits, target, 101, -10, 10))
+
+
+def test_simnorm_groups_sum_to_one():
+    x = th.randn(5, 32)
+    y = SimNorm(8)(x)
+    th.testing.assert_close(y.view(5, 4, 8).sum(-1), th.ones(5, 4))
+    th.testing.assert_close(y[:, :8], th.softmax(x[:, :8], -1))
+
+
+def reference_q_head(q: QEnsemble, head: int, x: th.Tensor) -> th.Tensor:
+    """One Q head computed the plain way: Linear -> LayerNorm -> Mish, ..., Linear (dropout off)."""
+    for linear, norm in zip(q.hidden_linears, q.hidden_norms, strict=True):
+        x = x @ linear.weight[head] + linear.bias[head]
+        x = F.mish(F.layer_norm(x, x.shape[-1:], norm.weight[head, 0], norm.bias[head, 0]))
+    return x @ q.output_linear.weight[head] + q.output_linear.bias[head]
+
+
+def test_q_ensemble_matches_per_head_mlps():
+    th.manual_seed(0)
+    q = QEnsemble(num_q=5, in_dim=7, hidden_dims=[16, 16], num_bins=11, dropout=0.01).eval()
+    for p in q.parameters():
+        p.data.normal_()
+    x = th.randn(9, 7)
+    all_heads = q(x)
+    assert all_heads.shape == (5, 9, 11)
+    for head in range(5):
+        th.testing.assert_close(all_heads[head], reference_q_head(q, head, x), rtol=1e-4, atol=1e-4)
+    subset = q(x, th.tensor([3, 1]))
+    th.testing.assert_close(subset, all_heads[[3, 1]])
+    # detach: gradient reaches the input, not the parameters
+    x.requires_grad_(True)
+    q(x, th.tensor([0, 2]), detach=True).sum().backward()
+    assert x.grad is not None and all(p.grad is None for p in q.parameters())
+
+
+def test_discount_heuristic():
+    assert discount_from_episode_length(1000) == pytest.approx(0.995)
+    assert discount_from_episode_length(500) == pytest.approx(0.99)
+    assert discount_from_episode_length(200) == pytest.approx(0.975)
+    assert discount_from_episode_length(100) == pytest.approx(0.95)
+    assert discount_from_episode_length(10) == pytest.approx(0.95)
+    assert discount_from_episode_length(100_000) == pytest.approx(0.995)
+
+
+@pytest.fixture
+def model():
+    th.manual_seed(0)
+    model = TDMPC2(
+        "MlpPolicy",
+        "Pendulum-v1",
+        **small_kwargs(policy_kwargs=dict(model_size=1, latent_dim=16, mlp_dim=32, enc_dim=32, num_q=3, dropout=0.0)),
+    )
+    for p in model.policy.world_model.parameters():
+        p.data.normal_(0, 0.3)
+    model.policy.world_model.target_q.load_state_dict(model.policy.world_model.q_ensemble.state_dict())
+    return model
+
+
+def test_initial_reward_and_q_are_zero():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    world_model = model.policy.world_model
+    z = world_model.encode(th.randn(4, 3))
+    a = th.rand(4, 1) * 2 - 1
+    th.testing.assert_close(two_hot_inv(world_model.reward(z, a), world_model.bins), th.zeros(4, 1), atol=1e-5, rtol=0)
+    th.testing.assert_close(world_model.Q(z, a, "avg"), th.zeros(4, 1), atol=1e-5, rtol=0)
+
+
+def test_policy_prior_statistics(model):
+    world_model = model.policy.world_model
+    z = world_model.encode(th.randn(6, 3))
+    th.manual_seed(1)
+    sample = world_model.pi(z)
+    assert th.all(sample.log_std >= -10) and th.all(sample.log_std <= 2)
+    assert th.all(sample.action.abs() <= 1)
+    # scaled entropy = -(Gaussian log-prob before tanh) * action_dim
+    mean, raw_log_std = world_model.policy_prior(z).chunk(2, -1)
+    th.manual_seed(1)
+    eps = th.randn(mean.shape)
+    pre_tanh = mean + eps * sample.log_std.exp()
+    log_prob = th.distributions.Normal(mean, sample.log_std.exp()).log_prob(pre_tanh).sum(-1, keepdim=True)
+    th.testing.assert_close(sample.scaled_entropy, -log_prob * 1, rtol=1e-4, atol=1e-4)
+    th.testing.assert_close(sample.action, th.tanh(pre_tanh))
+
+
+def test_estimate_value_matches_loop(model):
+    world_model, config = model.policy.world_model, model.policy.planner_config
+    z0 = world_model.encode(th.randn(5, 3))
+    actions = th.rand(3, 5, 1) * 2 - 1
+    value = estimate_value(world_model, z0, actions, config, th.Generator().manual_seed(7))
+    expected = []
+    for i in range(5):
+        z, total = z0[i : i + 1], 0.0
+        for t in range(3):
+            total += config.discount**t * two_hot_inv(world_model.reward(z, actions[t, i : i + 1]), BINS).item()
+            z = world_model.next(z, actions[t, i : i + 1])
+        expected.append(total)
+    # terminal value: the same policy noise and Q heads as the batched call
+    z_h = z0
+    for t in range(3):
+        z_h = world_model.next(z_h, actions[t])
+    generator = th.Generator().manual_seed(7)
+    terminal_action = world_model.pi(z_h, generator).action
+    members = th.randperm(world_model.num_q, generator=generator)[:2]
+    q_heads = two_hot_inv(world_model.q_ensemble(th.cat([z_h, terminal_action], -1), members), BINS)
+    expected_value = th.tensor(expected).unsqueeze(-1) + config.discount**3 * q_heads.mean(0)
+    th.testing.assert_close(value, expected_value, rtol=1e-4, atol=1e-4)
+
+
+class QuadraticRewardModel:
+    """A world model whose reward is -(a - goal)^2 and whose values are 0: the planner must find `goal`."""
+
+    def __init__(self, goal: th.Tensor):
+        self.goal = goal
+        self.action_dim = goal.shape[-1]
+        self.bins = BINS
+
+    def reward(self, z, a):
+        r = -((a - self.goal) ** 2).sum(-1, keepdim=True)
+        return th.log(two_hot(r, 101, -10, 10) + 1e-12)
+
+    def next(self, z, a):
+        return z
+
+    def pi(self, z, generator=None):
+        action = th.zeros(*z.shape[:-1], self.action_dim)
+        return PolicySample(action, action, action, action[..., :1], action[..., :1])
+
+    def Q(self, z, a, return_type="avg", generator=None):  # noqa: N802
+        return th.zeros(*z.shape[:-1], 1)
+
+
+def test_mppi_finds_the_best_action_sequence_per_env():
+    goal = th.tensor([0.5, -0.3])
+    config = MPPIConfig(horizon=3, iterations=8, num_samples=256, num_elites=32, num_pi_trajs=8, discount=0.9)
+    result = plan(
+        QuadraticRewardModel(goal),
+        th.zeros(2, 4),
+        th.zeros(2, 3, 2),
+        config,
+        explore=False,
+        generator=th.Generator().manual_seed(0),
+    )
+    th.testing.assert_close(result.mean, goal.expand(2, 2), atol=0.05, rtol=0)
+    th.testing.assert_close(result.action, goal.expand(2, 2), atol=0.15, rtol=0)
+    th.testing.assert_close(result.warm_start_mean[:, :2], goal.expand(2, 2, 2), atol=0.05, rtol=0)
+    assert th.all(result.warm_start_mean[:, -1] == 0)
+    assert th.all(result.std >= config.min_std) and th.all(result.std <= config.max_std)
+
+
+def test_update_losses_match_reference(model):
+    """The batched update computes the losses of TD-MPC2's update written step by step (official loop form)."""
+    world_model = model.policy.world_model
+    H, B = 3, 6
+    generator = np.random.default_rng(0)
+    batch = type(
+        "Batch",
+        (),
+        dict(
+            observations=th.tensor(generator.normal(size=(H + 1, B, 3)), dtype=th.float32),
+            actions=th.tensor(generator.uniform(-1, 1, size=(H, B, 1)), dtype=th.float32),
+            rewards=th.tensor(generator.normal(size=(H, B, 1)), dtype=th.float32),
+            terminations=th.zeros(H, B, 1),
+            planner_means=th.zeros(H, B, 1),
+            planner_stds=th.ones(H, B, 1),
+        ),
+    )
+    rho, gamma = model.rho, model.gamma
+    th.manual_seed(5)
+    with th.no_grad():
+        next_z = world_model.encode(batch.observations[1:])
+        pi_next = world_model.pi(next_z).action
+        members = th.randperm(world_model.num_q)[:2]
+        q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), BINS)
+        td_target = batch.rewards + gamma * q_next.view(2, H, B, 1).min(0).values
+        z = world_model.encode(batch.observations[0])
+        consistency, reward_loss, value_loss = 0.0, 0.0, 0.0
+        for t in range(H):
+            za = th.cat([z, batch.actions[t]], -1)
+            reward_loss += rho**t * soft_ce(world_model.reward_head(za), batch.rewards[t], 101, -10, 10).mean()
+            for head in range(world_model.num_q):
+                logits = reference_q_head(world_model.q_ensemble, head, za)
+                value_loss += rho**t * soft_ce(logits, td_target[t], 101, -10, 10).mean()
+            z = world_model.next(z, batch.actions[t])
+            consistency += rho**t * F.mse_loss(z, next_z[t])
+    th.manual_seed(5)
+    model.policy.set_training_mode(True)
+    logged = model._update(batch)
+    assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
+    assert logged["reward_loss"].item() == pytest.approx(reward_loss.item() / H, rel=1e-4)
+    assert logged["value_loss"].item() == pytest.approx(value_loss.item() / (H * world_model.num_q), rel=1e-4)
+    expected_total = 20 * consistency.item() / H + 0.1 * reward_loss.item() / H + 0.1 * value_loss.item() / (3 * H)
+    assert logged["total_loss"].item() == pytest.approx(expected_total, rel=1e-4)
