@@ -92,7 +92,8 @@ def main() -> None:
 
     output = args.output or Path(__file__).parent / "results" / f"learning_{args.env}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"machine": platform.processor() or platform.machine(), "cpus": multiprocessing.cpu_count(), "torch": th.__version__}
+    meta = {"machine": platform.processor() or platform.machine(), "cpus": multiprocessing.cpu_count()}
+    meta["torch"] = th.__version__
     output.write_text(json.dumps({"args": vars(args) | {"output": str(output)}, "meta": meta, "runs": runs}, indent=2))
     print(f"results written to {output}")
 

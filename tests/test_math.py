@@ -119,7 +119,7 @@ def test_policy_prior_statistics(model):
     assert th.all(sample.log_std >= -10) and th.all(sample.log_std <= 2)
     assert th.all(sample.action.abs() <= 1)
     # scaled entropy = -(Gaussian log-prob before tanh) * action_dim
-    mean, raw_log_std = world_model.policy_prior(z).chunk(2, -1)
+    mean, _raw_log_std = world_model.policy_prior(z).chunk(2, -1)
     th.manual_seed(1)
     eps = th.randn(mean.shape)
     pre_tanh = mean + eps * sample.log_std.exp()
@@ -171,7 +171,7 @@ class QuadraticRewardModel:
         action = th.zeros(*z.shape[:-1], self.action_dim)
         return PolicySample(action, action, action, action[..., :1], action[..., :1])
 
-    def Q(self, z, a, return_type="avg", generator=None):  # noqa: N802
+    def Q(self, z, a, return_type="avg", generator=None):
         return th.zeros(*z.shape[:-1], 1)
 
 
