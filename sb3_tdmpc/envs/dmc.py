@@ -12,6 +12,15 @@ from sb3_tdmpc.envs.wrappers import ActionRepeat
 INSTALL_HINT = "pip install sb3-tdmpc[envs]"
 
 
+def _restore_numpy_in1d() -> None:
+    """
+    dm_control 1.0.28 (the release that matches metaworld's mujoco 3.3.0 pin) calls ``np.in1d`` in the quadruped
+    domain; NumPy 2.4 removed that alias of ``np.isin``. Put it back so quadruped tasks build on any NumPy.
+    """
+    if not hasattr(np, "in1d"):
+        np.in1d = np.isin  # type: ignore[attr-defined]
+
+
 def make_dmc_env(
     domain: str,
     task: str,
@@ -44,6 +53,7 @@ def make_dmc_env(
             f"DMControl task {domain}-{task} needs dm_control and shimmy, which are not installed: {INSTALL_HINT}"
         ) from error
 
+    _restore_numpy_in1d()
     dm_env = suite.load(domain_name=domain, task_name=task, task_kwargs=task_kwargs)
     env: gym.Env = DmControlCompatibilityV0(dm_env, render_mode=render_mode, render_kwargs=render_kwargs)
     env = ActionRepeat(env, action_repeat)

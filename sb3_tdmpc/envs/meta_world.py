@@ -3,6 +3,7 @@
 from typing import Any
 
 import gymnasium as gym
+from gymnasium.envs.registration import load_env_creator
 
 from sb3_tdmpc.envs.wrappers import ActionRepeat, MetaWorldAdapter
 
@@ -33,14 +34,10 @@ def make_metaworld_env(
     except ImportError as error:
         raise ModuleNotFoundError(f"Meta-World task {task} needs metaworld, which is not installed: {INSTALL_HINT}") from error
 
-    env = gym.make(
-        "Meta-World/MT1",
-        env_name=task,
-        max_episode_steps=episode_steps * action_repeat,
-        render_mode=render_mode,
-        # Our registered id gets the env checker; checking the raw env only warns about its goal bounds.
-        disable_env_checker=True,
-        **mt1_kwargs,
-    )
+    # The entry point of "Meta-World/MT1", called directly: a nested gym.make would make the wrappers report the
+    # inner spec ("Meta-World/MT1", 200 steps) where SB3 and TDMPC2 must read ours (our id, 100 agent steps).
+    entry_point = gym.spec("Meta-World/MT1").entry_point
+    make_mt1 = entry_point if callable(entry_point) else load_env_creator(entry_point)
+    env = make_mt1(env_name=task, max_episode_steps=episode_steps * action_repeat, render_mode=render_mode, **mt1_kwargs)
     env = ActionRepeat(env, action_repeat)
     return MetaWorldAdapter(env)

@@ -1,0 +1,388 @@
+"""
+``python -m sb3_tdmpc.compare``: train several algorithms on one task through the identical zoo pipeline and compare them.
+
+Each (algorithm, seed) is one ``python -m sb3_tdmpc.train`` run with the same ``--eval-freq``, ``--eval-episodes``,
+``--n-eval-envs``, seeds and log folder, so the runs land in the zoo's usual ``<folder>/<algo>/<env>_<id>/``
+folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) receives:
+
+- ``learning_curves.png``: mean eval return (or success rate) and its 95% confidence band per algorithm,
+  x = environment (agent) steps, with the published TD-MPC2 and SAC curves on the same axes when the task
+  is in the paper's results;
+- ``results.md``: a markdown table of mean +- 95% CI at fixed steps;
+- ``results.pkl``: the curves in the format of the zoo's ``all_plots -o`` output, so the zoo's
+  ``plot_from_file`` reads it (``python -m rl_zoo3.cli plot_from_file -i results.pkl``).
+
+Example::
+
+    python -m sb3_tdmpc.compare --algos tdmpc2 sac --env dmc/walker-walk-v0 --seeds 3 -n 500000 --eval-freq 10000
+"""
+
+import argparse
+import os
+import pickle
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytablewriter
+import yaml
+from huggingface_sb3 import EnvironmentName
+from matplotlib.figure import Figure
+from rl_zoo3.utils import get_latest_run_id
+from scipy import stats
+
+from sb3_tdmpc.envs import paper_task_name
+
+# Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
+PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
+# Published curves of the official TD-MPC2 and SAC runs (MIT licence, Hansen et al.), shipped with the package.
+PAPER_RESULTS_DEFAULT = Path(__file__).parent / "data" / "paper_results"
+PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3": "DreamerV3"}
+
+# Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
+ENV_HYPERPARAMS = ("env_wrapper", "vec_env_wrapper", "normalize", "frame_stack", "env_kwargs", "n_envs")
+CONFIDENCE = 0.95
+MAX_TABLE_COLUMNS = 5
+
+
+@dataclass
+class Curves:
+    """
+    Evaluation scores of several runs of one algorithm.
+
+    :param label: legend / table label
+    :param timesteps: environment steps of the evaluations, shape (n_evals,)
+    :param scores: mean score of each run at each evaluation, shape (n_runs, n_evals)
+    """
+
+    label: str
+    timesteps: np.ndarray
+    scores: np.ndarray
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=["tdmpc2", "sac"], help="Algorithms to compare (zoo names)")
+    parser.add_argument("--env", required=True, help="Environment id, e.g. dmc/walker-walk-v0")
+    parser.add_argument("--seeds", type=int, default=3, help="Number of seeds per algorithm (seeds 0..N-1)")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=-1, help="Training steps (default: the yml's n_timesteps)")
+    parser.add_argument("-f", "--log-folder", default="logs", help="The train command's log folder")
+    parser.add_argument("--eval-freq", type=int, default=25000, help="Evaluate every n steps (train command flag)")
+    parser.add_argument("--eval-episodes", type=int, default=5, help="Episodes per evaluation (train command flag)")
+    parser.add_argument("--n-eval-envs", type=int, default=1, help="Evaluation environments (train command flag)")
+    parser.add_argument("-P", "--progress", action="store_true", help="Show each run's progress bar (needs tqdm and rich)")
+    parser.add_argument("--verbose", type=int, default=1, help="Verbosity of the training runs")
+    parser.add_argument("--train-args", default="", help='Extra train flags for every algorithm, e.g. "--num-threads 1"')
+    parser.add_argument(
+        "--algo-args",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("ALGO", "ARGS"),
+        help='Extra train flags for one algorithm (repeatable), e.g. --algo-args tdmpc2 "-params horizon:5"',
+    )
+    parser.add_argument("--plot-only", action="store_true", help="Do not train: use the latest --seeds runs of each algorithm")
+    parser.add_argument("--metric", choices=["auto", "reward", "success"], default="auto", help="auto: success when logged")
+    parser.add_argument("--table-steps", type=int, nargs="+", help=f"Steps of the table (default: {MAX_TABLE_COLUMNS} evals)")
+    parser.add_argument("--paper-results", type=Path, help=f"Published curves folder (default: ${PAPER_RESULTS_ENV_VAR})")
+    parser.add_argument("--paper-algos", nargs="*", default=["tdmpc2", "sac"], help="Published curves to draw")
+    parser.add_argument("-o", "--output", type=Path, help="Output folder (default: <log-folder>/compare/<env>_<id>)")
+    return parser.parse_args(argv)
+
+
+def run_dir(log_folder: str, algo: str, env_name: EnvironmentName, run_id: int) -> Path:
+    """:return: the folder the zoo writes run ``run_id`` of ``algo`` on ``env_name`` to"""
+    return Path(log_folder) / algo / f"{env_name}_{run_id}"
+
+
+def train_command(args: argparse.Namespace, algo: str, seed: int) -> list[str]:
+    """:return: the ``sb3_tdmpc.train`` command line of one run"""
+    command = [sys.executable, "-m", "sb3_tdmpc.train", "--algo", algo, "--env", args.env, "--seed", str(seed)]
+    command += ["-f", args.log_folder, "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
+    command += ["--n-eval-envs", str(args.n_eval_envs), "--verbose", str(args.verbose)]
+    if args.n_timesteps > 0:
+        command += ["-n", str(args.n_timesteps)]
+    if args.progress:
+        command.append("-P")
+    command += shlex.split(args.train_args)
+    for name, extra in args.algo_args:
+        if name == algo:
+            command += shlex.split(extra)
+    return command
+
+
+def train_all(args: argparse.Namespace, env_name: EnvironmentName) -> dict[str, list[Path]]:
+    """
+    Train every algorithm on every seed, one run after the other (so the zoo's run ids do not race).
+
+    :return: the run folders of each algorithm
+    """
+    jobs = [(algo, seed) for algo in args.algos for seed in range(args.seeds)]
+    runs: dict[str, list[Path]] = {algo: [] for algo in args.algos}
+    start = time.time()
+    for index, (algo, seed) in enumerate(jobs):
+        expected_dir = run_dir(args.log_folder, algo, env_name, get_latest_run_id(f"{args.log_folder}/{algo}", env_name) + 1)
+        elapsed = time.time() - start
+        eta = f", about {elapsed / index * (len(jobs) - index) / 60:.1f} min left" if index > 0 else ""
+        print(f"=== [{index + 1}/{len(jobs)}] {algo} seed {seed} -> {expected_dir} ({elapsed / 60:.1f} min elapsed{eta})")
+        command = train_command(args, algo, seed)
+        if subprocess.run(command).returncode != 0:
+            raise RuntimeError(f"Training run failed: {shlex.join(command)}")
+        if not (expected_dir / "evaluations.npz").is_file():
+            raise RuntimeError(f"{expected_dir} has no evaluations.npz: was --eval-freq larger than the budget?")
+        runs[algo].append(expected_dir)
+    print(f"=== {len(jobs)} runs done in {(time.time() - start) / 60:.1f} min")
+    return runs
+
+
+def latest_runs(args: argparse.Namespace, env_name: EnvironmentName) -> dict[str, list[Path]]:
+    """:return: the latest ``--seeds`` runs (with evaluations) of each algorithm, for ``--plot-only``"""
+    runs = {}
+    for algo in args.algos:
+        last_id = get_latest_run_id(f"{args.log_folder}/{algo}", env_name)
+        candidates = [run_dir(args.log_folder, algo, env_name, run_id) for run_id in range(last_id, 0, -1)]
+        found = [path for path in candidates if (path / "evaluations.npz").is_file()][: args.seeds]
+        if not found:
+            raise FileNotFoundError(f"No {algo} run with evaluations for {env_name} in {args.log_folder}/{algo}")
+        runs[algo] = sorted(found)
+    return runs
+
+
+def logs_success(path: Path) -> bool:
+    """:return: whether the run's evaluations recorded ``is_success``"""
+    with np.load(path / "evaluations.npz") as log:
+        return "successes" in log and log["successes"].size > 0
+
+
+def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
+    """
+    Read ``evaluations.npz`` of each run (mean over the eval episodes), truncated to the evaluations all runs have.
+
+    :param label: label of the curves
+    :param run_dirs: zoo run folders
+    :param metric: ``"reward"`` (eval return) or ``"success"`` (success rate)
+    """
+    key = "successes" if metric == "success" else "results"
+    timesteps, scores = [], []
+    for path in run_dirs:
+        with np.load(path / "evaluations.npz") as log:
+            timesteps.append(log["timesteps"])
+            scores.append(log[key].mean(axis=1))
+    n_evals = min(len(steps) for steps in timesteps)
+    for steps in timesteps[1:]:
+        if not np.array_equal(steps[:n_evals], timesteps[0][:n_evals]):
+            raise ValueError(f"The {label} runs were evaluated at different steps: {run_dirs}")
+    return Curves(label, timesteps[0][:n_evals], np.stack([score[:n_evals] for score in scores]))
+
+
+def paper_results_dir(args: argparse.Namespace) -> Path | None:
+    """:return: the folder of published curves, if there is one"""
+    for candidate in (args.paper_results, os.environ.get(PAPER_RESULTS_ENV_VAR), PAPER_RESULTS_DEFAULT):
+        if candidate is not None and Path(candidate).is_dir():
+            return Path(candidate)
+    return None
+
+
+def load_paper_curves(folder: Path, algo: str, task: str, metric: str) -> Curves | None:
+    """
+    Read a published learning curve ``<folder>/<algo>/<task>.csv`` (columns ``step,reward|success,seed``).
+
+    :return: the curves at the steps every seed has, or None when the file or the metric is missing
+    """
+    path = folder / algo / f"{task}.csv"
+    if not path.is_file():
+        return None
+    table = pd.read_csv(path)
+    if metric not in table.columns:
+        return None
+    by_seed = table.pivot_table(index="seed", columns="step", values=metric).dropna(axis="columns")
+    label = f"{PAPER_LABELS.get(algo, algo)} (paper)"
+    return Curves(label, by_seed.columns.to_numpy(), by_seed.to_numpy())
+
+
+def confidence_interval(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Mean over runs and the half-width of its Student-t confidence interval (0 with a single run).
+
+    :param scores: shape (n_runs, n_points)
+    :return: mean and half-width, shape (n_points,) each
+    """
+    n_runs = scores.shape[0]
+    mean = scores.mean(axis=0)
+    if n_runs < 2:
+        return mean, np.zeros_like(mean)
+    t_quantile = stats.t.ppf((1 + confidence) / 2, df=n_runs - 1)
+    return mean, t_quantile * scores.std(axis=0, ddof=1) / np.sqrt(n_runs)
+
+
+def values_at(curves: Curves, steps: np.ndarray) -> np.ndarray:
+    """
+    Each run's score at ``steps``, linearly interpolated between evaluations (NaN outside the evaluated range).
+
+    :return: shape (n_runs, len(steps))
+    """
+    inside = (steps >= curves.timesteps[0]) & (steps <= curves.timesteps[-1])
+    values = np.stack([np.interp(steps, curves.timesteps, run) for run in curves.scores])
+    values[:, ~inside] = np.nan
+    return values
+
+
+def clip_to(curves: Curves, max_step: float) -> Curves:
+    """:return: the curves up to ``max_step``, ending exactly there when they extend beyond it"""
+    kept = curves.timesteps <= max_step
+    steps = curves.timesteps[kept]
+    if curves.timesteps[-1] > max_step:
+        steps = np.append(steps, max_step)
+    return Curves(curves.label, steps, values_at(curves, steps))
+
+
+def plot_curves(curves: list[Curves], paper: list[Curves], path: Path, title: str, ylabel: str) -> None:
+    """Draw mean and confidence band of each algorithm (ours solid, the published ones dashed) into ``path``."""
+    figure = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = figure.subplots()
+    max_step = max(curve.timesteps[-1] for curve in curves)
+    for curve, style in [(curve, "-") for curve in curves] + [(clip_to(curve, max_step), "--") for curve in paper]:
+        mean, half_width = confidence_interval(curve.scores)
+        (line,) = ax.plot(curve.timesteps, mean, style, linewidth=2, label=f"{curve.label} (n={len(curve.scores)})")
+        ax.fill_between(curve.timesteps, mean - half_width, mean + half_width, color=line.get_color(), alpha=0.2)
+    ax.set(title=title, xlabel="Environment steps", ylabel=ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    figure.savefig(path, dpi=120)
+
+
+def format_cell(values: np.ndarray, decimals: int) -> str:
+    """:return: ``mean ± half-width`` over the runs of one column, or ``n/a``"""
+    if np.isnan(values).any():
+        return "n/a"
+    mean, half_width = confidence_interval(values[:, None])
+    return f"{mean[0]:.{decimals}f} ± {half_width[0]:.{decimals}f}"
+
+
+def table_steps(curves: list[Curves], requested: list[int] | None) -> np.ndarray:
+    """:return: the requested steps, or up to ``MAX_TABLE_COLUMNS`` evenly spaced evaluations (always the last)"""
+    if requested:
+        return np.array(requested)
+    timesteps = min((curve.timesteps for curve in curves), key=len)
+    indices = np.unique(np.linspace(0, len(timesteps) - 1, min(MAX_TABLE_COLUMNS, len(timesteps))).round().astype(int))
+    return timesteps[indices]
+
+
+def results_table(curves: list[Curves], paper: list[Curves], steps: np.ndarray, decimals: int) -> str:
+    """:return: markdown table, one row per algorithm, one column per step"""
+    writer = pytablewriter.MarkdownTableWriter()
+    writer.headers = ["Algorithm", "Runs", *[f"{step:,}" for step in steps]]
+    writer.value_matrix = [
+        [curve.label, len(curve.scores), *[format_cell(column, decimals) for column in values_at(curve, steps).T]]
+        for curve in curves + paper
+    ]
+    writer.margin = 1
+    return writer.dumps()
+
+
+def environment_differences(runs: dict[str, list[Path]]) -> list[str]:
+    """:return: the env-related hyperparameters (wrappers, normalization...) that differ between runs"""
+    seen: dict[str, set[str]] = {key: set() for key in ENV_HYPERPARAMS}
+    for run_dirs in runs.values():
+        for path in run_dirs:
+            config_file = next(path.glob("*/config.yml"), None)
+            if config_file is None:
+                continue
+            config = dict(yaml.load(config_file.read_text(), Loader=yaml.UnsafeLoader))
+            for key in ENV_HYPERPARAMS:
+                seen[key].add(repr(config.get(key)))
+    return [f"{key}: {' vs '.join(sorted(values))}" for key, values in seen.items() if len(values) > 1]
+
+
+def zoo_results(curves_by_algo: dict[str, Curves], env_name: str, folder_label: str) -> dict:
+    """:return: the curves in the format of ``rl_zoo3.plots.all_plots -o`` (read by ``plot_from_file``)"""
+    results: dict = {env_name: {}}
+    headers, row = ["Environments"], [env_name]
+    for algo, curve in curves_by_algo.items():
+        n_runs = len(curve.scores)
+        std_error = curve.scores.std(axis=0) / np.sqrt(n_runs)
+        key = f"{algo.upper()}-{folder_label}"
+        results[env_name][key] = {
+            "timesteps": curve.timesteps,
+            "mean": curve.scores.mean(axis=0),
+            "std_error": std_error,
+            "last_evals": curve.scores[:, -1],
+            "std_error_last_eval": std_error[-1],
+            "mean_per_eval": curve.scores.T,
+        }
+        headers.append(algo.upper())
+        row.append(f"{curve.scores[:, -1].mean():.0f} +/- {std_error[-1]:.0f}")
+    results["results_table"] = {"headers": headers, "value_matrix": [["", *[folder_label] * len(curves_by_algo)], row]}
+    return results
+
+
+def write_report(
+    args: argparse.Namespace, runs: dict[str, list[Path]], env_name: EnvironmentName, output: Path
+) -> tuple[Path, Path]:
+    """
+    Aggregate the runs and write the PNG, the markdown table and the zoo pickle into ``output``.
+
+    :return: paths of the PNG and of the markdown file
+    """
+    metric = args.metric
+    if metric == "auto":
+        metric = "success" if all(logs_success(path) for paths in runs.values() for path in paths) else "reward"
+    curves_by_algo = {algo: load_curves(algo, run_dirs, metric) for algo, run_dirs in runs.items()}
+    curves = list(curves_by_algo.values())
+
+    paper: list[Curves] = []
+    task = paper_task_name(args.env)
+    paper_dir = paper_results_dir(args)
+    if task is not None and paper_dir is not None:
+        paper = [c for algo in args.paper_algos if (c := load_paper_curves(paper_dir, algo, task, metric)) is not None]
+
+    ylabel = "Success rate" if metric == "success" else "Episode return"
+    output.mkdir(parents=True, exist_ok=True)
+    png_path, table_path = output / "learning_curves.png", output / "results.md"
+    plot_curves(curves, paper, png_path, args.env, ylabel)
+
+    steps = table_steps(curves, args.table_steps)
+    lines = [
+        f"# {' vs '.join(args.algos)} on {args.env}",
+        "",
+        f"{ylabel} of the evaluations, mean ± half-width of the {CONFIDENCE:.0%} Student-t confidence interval over runs.",
+        f"Evaluation: every {args.eval_freq} steps, {args.eval_episodes} episodes, {args.n_eval_envs} eval env(s).",
+        "",
+        results_table(curves, paper, steps, decimals=2 if metric == "success" else 1).strip(),
+        "",
+    ]
+    if paper:
+        lines += [f"Published curves: `{paper_dir}/<algo>/{task}.csv` (linearly interpolated between their evaluations).", ""]
+    differences = environment_differences(runs)
+    if differences:
+        print("WARNING: the algorithms did not see the same environment:", "; ".join(differences))
+        lines += ["**The runs used different environment settings:** " + "; ".join(differences), ""]
+    lines += ["Runs:", "", *[f"- {algo}: " + ", ".join(f"`{path}`" for path in paths) for algo, paths in runs.items()], ""]
+    table_path.write_text("\n".join(lines))
+
+    with open(output / "results.pkl", "wb") as file:
+        pickle.dump(zoo_results(curves_by_algo, env_name, Path(args.log_folder).name), file)
+    return png_path, table_path
+
+
+def main(argv: list[str] | None = None) -> None:
+    """
+    :param argv: command line arguments without the program name (default: ``sys.argv[1:]``)
+    """
+    args = parse_args(argv)
+    env_name = EnvironmentName(args.env)
+    runs = latest_runs(args, env_name) if args.plot_only else train_all(args, env_name)
+    compare_folder = f"{args.log_folder}/compare"
+    output = args.output or Path(compare_folder) / f"{env_name}_{get_latest_run_id(compare_folder, env_name) + 1}"
+    png_path, table_path = write_report(args, runs, env_name, output)
+    print(table_path.read_text())
+    print(f"Learning curves: {png_path}\nTable: {table_path}")
+
+
+if __name__ == "__main__":
+    main()

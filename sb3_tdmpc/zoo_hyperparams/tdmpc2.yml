@@ -1,0 +1,139 @@
+# TD-MPC2 in RL Baselines3 Zoo format (python -m sb3_tdmpc.train --algo tdmpc2 --env <id>).
+# TD-MPC2 uses one set of hyperparameters for every task: the TDMPC2 class defaults are the published ones
+# (5M-parameter model, horizon 3, MPPI 6 iterations x 512 samples, discount and seed steps derived from the
+# episode length). Entries set the training budget, the policy, and the settings the paper's protocol fixes.
+# There is no 'default' entry on purpose: an env without an entry is an error, not a silent guess.
+# n_timesteps are agent steps; DMControl/Meta-World budgets match the published curves.
+
+# === Gymnasium classic control and MuJoCo ===
+
+Pendulum-v1:
+  n_timesteps: 20000
+  policy: 'MlpPolicy'
+
+# The official TD-MPC2 code caps the discount at 0.99 and uses rho 0.7 on Gymnasium MuJoCo tasks.
+InvertedPendulum-v5: &mujoco-defaults
+  n_timesteps: !!float 5e4
+  policy: 'MlpPolicy'
+  gamma: 0.99
+  rho: 0.7
+
+HalfCheetah-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 1e6
+
+Hopper-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 1e6
+
+Walker2d-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 1e6
+
+Ant-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 1e6
+
+Humanoid-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 2e6
+
+# === DeepMind Control Suite (sb3_tdmpc.envs: action repeat 2, 500 agent steps per episode) ===
+# Episodes only end by time limit (paper protocol): no termination head.
+
+dmc/cartpole-swingup-v0: &dmc-defaults
+  n_timesteps: !!float 4e6
+  policy: 'MlpPolicy'
+  episodic: False
+
+dmc/cartpole-balance-v0:
+  <<: *dmc-defaults
+
+dmc/pendulum-swingup-v0:
+  <<: *dmc-defaults
+
+dmc/acrobot-swingup-v0:
+  <<: *dmc-defaults
+
+dmc/reacher-easy-v0:
+  <<: *dmc-defaults
+
+dmc/reacher-hard-v0:
+  <<: *dmc-defaults
+
+dmc/finger-spin-v0:
+  <<: *dmc-defaults
+
+dmc/cup-catch-v0:
+  <<: *dmc-defaults
+
+dmc/walker-stand-v0:
+  <<: *dmc-defaults
+
+dmc/walker-walk-v0:
+  <<: *dmc-defaults
+
+dmc/walker-run-v0:
+  <<: *dmc-defaults
+
+dmc/cheetah-run-v0:
+  <<: *dmc-defaults
+
+dmc/hopper-stand-v0:
+  <<: *dmc-defaults
+
+dmc/hopper-hop-v0:
+  <<: *dmc-defaults
+
+dmc/quadruped-walk-v0:
+  <<: *dmc-defaults
+
+dmc/humanoid-walk-v0: &dmc-long-defaults
+  <<: *dmc-defaults
+  n_timesteps: !!float 14e6
+
+dmc/dog-run-v0:
+  <<: *dmc-long-defaults
+
+# === Meta-World v3 MT1 (sb3_tdmpc.envs: action repeat 2, 100 agent steps, goal observable) ===
+
+mw/reach-v3: &mw-defaults
+  n_timesteps: !!float 2e6
+  policy: 'MlpPolicy'
+  episodic: False
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
+
+mw/push-v3:
+  <<: *mw-defaults
+
+mw/pick-place-v3:
+  <<: *mw-defaults
+
+mw/door-open-v3:
+  <<: *mw-defaults
+
+mw/drawer-close-v3:
+  <<: *mw-defaults
+
+mw/button-press-v3:
+  <<: *mw-defaults
+
+mw/window-open-v3:
+  <<: *mw-defaults
+
+mw/assembly-v3:
+  <<: *mw-defaults
+
+# === Gymnasium-Robotics (imported on demand; Dict observations) ===
+
+FetchReach-v4:
+  n_timesteps: 20000
+  policy: 'MultiInputPolicy'
+  episodic: False
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
+
+FetchPush-v4:
+  n_timesteps: !!float 1e6
+  policy: 'MultiInputPolicy'
+  episodic: False
+  monitor_kwargs: "dict(info_keywords=('is_success',))"

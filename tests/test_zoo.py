@@ -1,0 +1,327 @@
+"""
+``python -m sb3_tdmpc.train`` / ``enjoy`` / ``compare`` through RL Baselines3 Zoo, as rl-zoo's ``tests/test_train.py``:
+subprocess runs with tiny budgets, checked against the folders the zoo writes.
+"""
+
+import importlib.util
+import inspect
+import os
+import pickle
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import matplotlib
+import numpy as np
+import optuna
+import pytest
+import yaml
+
+import sb3_tdmpc
+from sb3_tdmpc.zoo import HYPERPARAMS_DIR, convert_tdmpc2_params, packaged_conf_file, sample_tdmpc2_params, zoo_argv
+
+REPO_ROOT = Path(__file__).parent.parent
+PAPER_RESULTS = Path(sb3_tdmpc.__file__).parent / "data" / "paper_results"
+HAS_DMC = importlib.util.find_spec("dm_control") is not None and importlib.util.find_spec("shimmy") is not None
+
+# Tiny models so that each run takes seconds on a 2-core CPU (values are evaluated by the zoo's StoreDict).
+TDMPC2_TINY = [
+    "-params",
+    "policy_kwargs:dict(model_size=1, mlp_dim=32, latent_dim=16, enc_dim=32, num_q=2)",
+    "num_samples:16",
+    "num_elites:4",
+    "num_pi_trajs:2",
+    "iterations:1",
+    "learning_starts:50",
+    "batch_size:8",
+    "buffer_size:2000",
+]
+SAC_TINY = ["-params", "policy_kwargs:dict(net_arch=[32, 32])", "learning_starts:50", "batch_size:32", "buffer_size:2000"]
+TINY = {"tdmpc2": TDMPC2_TINY, "sac": SAC_TINY}
+
+# The env ids the issue asks the yml files to cover.
+YML_ENV_IDS = [
+    "Pendulum-v1",
+    "InvertedPendulum-v5",
+    "HalfCheetah-v5",
+    "Hopper-v5",
+    "Walker2d-v5",
+    "Ant-v5",
+    "Humanoid-v5",
+    *[
+        f"dmc/{task}-v0"
+        for task in (
+            "cartpole-swingup cartpole-balance pendulum-swingup acrobot-swingup reacher-easy reacher-hard finger-spin "
+            "cup-catch walker-stand walker-walk walker-run cheetah-run hopper-stand hopper-hop quadruped-walk "
+            "humanoid-walk dog-run"
+        ).split()
+    ],
+    *[f"mw/{task}-v3" for task in "reach push pick-place door-open drawer-close button-press window-open assembly".split()],
+    "FetchReach-v4",
+    "FetchPush-v4",
+]
+
+
+def run_module(module: str, *args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    """Run ``python -m module args`` in ``cwd``, single-threaded (faster on a small CI machine)."""
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    result = subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=env, capture_output=True, text=True)
+    if check:
+        assert result.returncode == 0, f"{module} {args} failed:\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+    return result
+
+
+def train(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    return run_module("sb3_tdmpc.train", *args, cwd=cwd, check=check)
+
+
+def assert_zoo_run(run: Path, env_name: str) -> None:
+    """The files the zoo writes for one run."""
+    for name in ("evaluations.npz", "0.monitor.csv", f"{env_name}.zip", "best_model.zip"):
+        assert (run / name).is_file(), f"{run / name} missing"
+    for name in ("config.yml", "args.yml", "command.txt"):
+        assert (run / env_name / name).is_file(), f"{run / env_name / name} missing"
+
+
+# --- Plumbing (in-process, fast) ---
+
+
+def test_default_conf_points_at_the_packaged_yml():
+    completed = zoo_argv(["--env", "Pendulum-v1"])
+    assert completed[-4:] == ["--algo", "tdmpc2", "--conf-file", str(HYPERPARAMS_DIR / "tdmpc2.yml")]
+    assert zoo_argv(["--algo", "sac"])[-1] == str(HYPERPARAMS_DIR / "sac.yml")
+    # Explicit flags win; algorithms without a packaged yml keep the zoo's own.
+    assert zoo_argv(["--algo", "sac", "-conf", "my.yml"]) == ["--algo", "sac", "-conf", "my.yml"]
+    assert zoo_argv(["--algo=sac", "--conf-file=my.yml"]) == ["--algo=sac", "--conf-file=my.yml"]
+    assert zoo_argv(["--algo", "ppo"]) == ["--algo", "ppo"]
+    assert packaged_conf_file("ppo") is None
+    # enjoy: no conf, default folder
+    assert zoo_argv(["--algo", "sac"], conf=False, folder="logs") == ["--algo", "sac", "--folder", "logs"]
+    assert zoo_argv(["--algo", "sac", "-f", "x"], conf=False, folder="logs") == ["--algo", "sac", "-f", "x"]
+
+
+def test_algorithms_registered_in_the_zoo():
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+    from rl_zoo3.utils import ALGOS
+
+    from sb3_tdmpc import TDMPC2
+
+    zoo_argv([])
+    assert ALGOS["tdmpc2"] is TDMPC2
+    assert HYPERPARAMS_SAMPLER["tdmpc2"] is sample_tdmpc2_params
+    assert HYPERPARAMS_CONVERTER["tdmpc2"] is convert_tdmpc2_params
+    assert ALGOS["sac"].__name__ == "SAC"
+
+
+def test_tdmpc2_sampler():
+    params = {
+        "learning_rate": 3e-4,
+        "batch_size": 256,
+        "horizon": 3,
+        "num_samples": 512,
+        "model_size": 5,
+        "entropy_coef": 1e-4,
+        "rho": 0.5,
+    }
+    hyperparams = sample_tdmpc2_params(optuna.trial.FixedTrial(params), n_actions=2, n_envs=1, additional_args={})
+    expected = {key: value for key, value in params.items() if key != "model_size"}
+    assert hyperparams == {**expected, "policy_kwargs": {"model_size": 5}}
+    # --trial-id converts a stored trial's params the same way.
+    assert convert_tdmpc2_params(params) == hyperparams
+    study = optuna.create_study()
+    sampled = sample_tdmpc2_params(study.ask(), n_actions=2, n_envs=1, additional_args={})
+    assert sampled["policy_kwargs"]["model_size"] in (1, 5, 19) and 2 <= sampled["horizon"] <= 5
+
+
+def test_yml_files_cover_the_same_env_ids():
+    assert (REPO_ROOT / "zoo_hyperparams").resolve() == HYPERPARAMS_DIR.resolve()
+    configs = {algo: yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text()) for algo in ("tdmpc2", "sac")}
+    assert set(configs["tdmpc2"]) == set(configs["sac"]) == set(YML_ENV_IDS)
+    for algo, config in configs.items():
+        for env_id, hyperparams in config.items():
+            assert {"n_timesteps", "policy"} <= set(hyperparams), f"{algo} {env_id}"
+            expected_policy = "MultiInputPolicy" if env_id.startswith("Fetch") else "MlpPolicy"
+            assert hyperparams["policy"] == expected_policy
+    for env_id in YML_ENV_IDS:
+        hyperparams = configs["tdmpc2"][env_id]
+        if env_id.startswith(("dmc/", "mw/")):
+            assert hyperparams["episodic"] is False
+        assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"], env_id
+
+
+def test_tdmpc2_yml_keys_are_constructor_arguments():
+    from sb3_tdmpc import TDMPC2
+
+    zoo_keys = {"n_timesteps", "policy", "monitor_kwargs", "env_wrapper", "normalize", "n_envs", "frame_stack"}
+    arguments = set(inspect.signature(TDMPC2.__init__).parameters)
+    for env_id, hyperparams in yaml.safe_load((HYPERPARAMS_DIR / "tdmpc2.yml").read_text()).items():
+        assert set(hyperparams) - zoo_keys <= arguments, env_id
+
+
+def test_yml_env_ids_are_registered():
+    zoo_argv([])
+    for env_id in YML_ENV_IDS:
+        if env_id.startswith("Fetch"):
+            zoo_argv(["--env", env_id])
+            if importlib.util.find_spec("gymnasium_robotics") is None:
+                continue
+        assert env_id in gym.registry, env_id
+
+
+# --- Training command (subprocess, like rl-zoo's tests/test_train.py) ---
+
+
+@pytest.mark.parametrize("algo", ["tdmpc2", "sac"])
+def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
+    common = ["--algo", algo, "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "100", "--eval-episodes", "2"]
+    result = train(
+        *common,
+        *TINY[algo],
+        "-n",
+        "200",
+        "--seed",
+        "3",
+        "--n-eval-envs",
+        "2",
+        "-tb",
+        "tb",
+        "-P",
+        "--save-replay-buffer",
+        cwd=tmp_path,
+    )
+    run = tmp_path / "logs" / algo / "Pendulum-v1_1"
+    assert_zoo_run(run, "Pendulum-v1")
+    assert (run / "replay_buffer.pkl").is_file()
+    assert "Seed: 3" in result.stdout
+    assert any((tmp_path / "tb" / "Pendulum-v1").iterdir())
+    with np.load(run / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [100, 200] and log["results"].shape == (2, 2)
+    config = yaml.load((run / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert config["batch_size"] == (8 if algo == "tdmpc2" else 32)
+    args = yaml.load((run / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["conf_file"] == str(HYPERPARAMS_DIR / f"{algo}.yml")
+
+    result = train(*common, "-n", "100", "-i", str(run / "Pendulum-v1.zip"), "--save-replay-buffer", cwd=tmp_path)
+    assert "Loading pretrained agent" in result.stdout and "Loading replay buffer" in result.stdout
+    assert_zoo_run(tmp_path / "logs" / algo / "Pendulum-v1_2", "Pendulum-v1")
+
+
+@pytest.mark.parametrize("algo", ["tdmpc2", "sac"])
+def test_enjoy(tmp_path: Path, algo: str):
+    train("--algo", algo, "--env", "Pendulum-v1", "-f", "logs", "-n", "100", "--eval-freq", "-1", *TINY[algo], cwd=tmp_path)
+    result = run_module("sb3_tdmpc.enjoy", "--algo", algo, "--env", "Pendulum-v1", "--no-render", "-n", "250", cwd=tmp_path)
+    assert f"Loading logs/{algo}/Pendulum-v1_1/Pendulum-v1.zip" in result.stdout
+    assert "Episode Reward" in result.stdout
+
+
+@pytest.mark.parametrize("algo", ["tdmpc2", "sac"])
+def test_missing_env_entry_is_a_clear_error(tmp_path: Path, algo: str):
+    result = train("--algo", algo, "--env", "MountainCarContinuous-v0", "-n", "10", cwd=tmp_path, check=False)
+    assert result.returncode != 0
+    assert f"Hyperparameters not found for {algo}-MountainCarContinuous-v0" in result.stderr
+    assert str(HYPERPARAMS_DIR / f"{algo}.yml") in result.stderr
+
+
+def test_custom_conf_file(tmp_path: Path):
+    conf = tmp_path / "custom.yml"
+    conf.write_text(
+        "Pendulum-v1:\n  n_timesteps: 100\n  policy: 'MlpPolicy'\n  learning_starts: 60\n  batch_size: 16\n"
+        "  policy_kwargs: 'dict(net_arch=[16])'\n"
+    )
+    result = train(
+        "--algo", "sac", "--env", "Pendulum-v1", "-conf", str(conf), "--eval-freq", "-1", "--gym-packages", "sb3_tdmpc.envs",
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert f"Loading hyperparameters from: {conf}" in result.stdout
+    config = yaml.load((tmp_path / "logs/sac/Pendulum-v1_1/Pendulum-v1/config.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert config["learning_starts"] == 60 and config["n_timesteps"] == 100
+
+
+@pytest.mark.parametrize("algo", ["sac", pytest.param("tdmpc2", marks=pytest.mark.slow)])
+def test_optimize_with_shared_storage(tmp_path: Path, algo: str):
+    # Two workers sharing one Optuna journal file, as several machines would share a database.
+    storage = str(tmp_path / "optuna" / "study.log")
+    optimize = ["--algo", algo, "--env", "Pendulum-v1", "-optimize", "--n-trials", "1", "-n", "100", "--n-evaluations", "1"]
+    optimize += ["--eval-episodes", "1", "--storage", storage, "--study-name", "shared", "--no-optim-plots", "--seed", "0"]
+    if algo == "tdmpc2":
+        optimize += ["-params", "iterations:1"]  # not sampled; keeps the planner cheap
+    for _ in range(2):
+        train(*optimize, cwd=tmp_path)
+    storage_backend = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+    assert len(optuna.load_study(study_name="shared", storage=storage_backend).trials) == 2
+    assert list((tmp_path / "logs" / algo).glob("report_Pendulum-v1_1-trials-100-tpe-median_*.csv"))
+
+
+# --- Compare command ---
+
+
+def check_compare_output(tmp_path: Path, result: subprocess.CompletedProcess, algos: list[str], env_name: str) -> Path:
+    output = tmp_path / "logs" / "compare" / f"{env_name}_1"
+    png = output / "learning_curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (output / "results.md").read_text()
+    assert table in result.stdout
+    rows = [line for line in table.splitlines() if line.startswith("|")]
+    cells = [[cell.strip() for cell in row.split("|")[1:-1]] for row in rows]
+    assert cells[0] == ["Algorithm", "Runs", "100", "200"]
+    assert [row[0] for row in cells[2:]][: len(algos)] == algos
+    assert all(" ± " in cell for row in cells[2:] for cell in row[2:])
+    if PAPER_RESULTS.is_dir():
+        assert {"TD-MPC2 (paper)", "SAC (paper)"} <= {row[0] for row in cells[2:]}
+    return output
+
+
+SAC_COMPARE = ["--algos", "sac", "--env", "dmc/cartpole-swingup-v0", "--seeds", "2", "-n", "200", "--eval-freq", "100"]
+SAC_COMPARE += ["--eval-episodes", "1", "-f", "logs", "--paper-results", str(PAPER_RESULTS)]
+SAC_COMPARE += ["--algo-args", "sac", shlex.join(SAC_TINY)]
+
+
+@pytest.fixture(scope="module")
+def sac_compare(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+    """One tiny compare run shared by the compare tests: its folder and its output."""
+    if not HAS_DMC:
+        pytest.skip("needs dm_control and shimmy (pip install sb3-tdmpc[envs])")
+    folder = tmp_path_factory.mktemp("compare")
+    return folder, run_module("sb3_tdmpc.compare", *SAC_COMPARE, cwd=folder)
+
+
+def test_compare_sac_on_dmc(sac_compare):
+    folder, result = sac_compare
+    assert "[2/2] sac seed 1" in result.stdout
+    for run_id in (1, 2):
+        assert_zoo_run(folder / "logs" / "sac" / f"dmc-cartpole-swingup-v0_{run_id}", "dmc-cartpole-swingup-v0")
+    check_compare_output(folder, result, ["sac"], "dmc-cartpole-swingup-v0")
+
+    # Re-plot the same runs without training.
+    run_module("sb3_tdmpc.compare", *SAC_COMPARE, "--plot-only", "-o", "replot", cwd=folder)
+    assert "logs/sac/dmc-cartpole-swingup-v0_2" in (folder / "replot" / "results.md").read_text()
+
+
+def test_zoo_plot_scripts_read_the_runs_and_compare_output(sac_compare, monkeypatch):
+    pytest.importorskip("seaborn", reason="the zoo's plot scripts need rl-zoo3[plots]")
+    matplotlib.use("Agg")
+    from rl_zoo3.plots import all_plots, plot_from_file
+
+    folder, _ = sac_compare
+    env_name = "dmc-cartpole-swingup-v0"
+    monkeypatch.chdir(folder)
+    monkeypatch.setattr(sys, "argv", ["all_plots", "-a", "sac", "-e", env_name, "-f", "logs", "--no-display", "-o", "zoo"])
+    all_plots()
+    with open(folder / "zoo.pkl", "rb") as file:
+        assert set(pickle.load(file)[env_name]) == {"SAC-logs"}
+    compare_pickle = folder / "logs" / "compare" / f"{env_name}_1" / "results.pkl"
+    monkeypatch.setattr(sys, "argv", ["plot_from_file", "-i", str(compare_pickle), "-o", "zoo.png", "--format", "png"])
+    plot_from_file()
+    assert (folder / "zoo.png").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_DMC, reason="needs dm_control and shimmy (pip install sb3-tdmpc[envs])")
+def test_compare_tdmpc2_and_sac_on_dmc(tmp_path: Path):
+    compare = ["--algos", "tdmpc2", "sac", "--env", "dmc/cartpole-swingup-v0", "--seeds", "2", "-n", "200"]
+    compare += ["--eval-freq", "100", "--eval-episodes", "1", "-f", "logs", "--paper-results", str(PAPER_RESULTS)]
+    compare += ["--algo-args", "tdmpc2", shlex.join(TDMPC2_TINY), "--algo-args", "sac", shlex.join(SAC_TINY)]
+    result = run_module("sb3_tdmpc.compare", *compare, cwd=tmp_path)
+    check_compare_output(tmp_path, result, ["tdmpc2", "sac"], "dmc-cartpole-swingup-v0")
