@@ -1,100 +1,77 @@
 """
-Learning benchmark: TDMPC2 (default settings) and SB3's SAC (RL-Zoo hyperparameters) on the same env, seeds and
-evaluation protocol; prints the mean evaluation return per evaluation step and writes the curves to JSON.
+Learning benchmark: TDMPC2 (default settings, the zoo file's entry) and SB3's SAC (RL-Zoo hyperparameters) through
+the identical zoo pipeline of ``python -m sb3_tdmpc.compare`` (same seeds, evaluation and wrappers). Prints the mean
+evaluation return over seeds at every evaluation and writes the curves to JSON, next to compare's PNG and table.
 
-    python benchmarks/learning.py --env Pendulum-v1 --seeds 0 1 2 --steps 3000 --eval-freq 1000 --algos tdmpc2 sac
+    python benchmarks/learning.py --env Pendulum-v1 --seeds 3 --steps 3000 --eval-freq 1000 --jobs 2
 """
 
 import argparse
 import json
-import multiprocessing
+import os
 import platform
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import EvalCallback
-from stable_baselines3.common.env_util import make_vec_env
+from huggingface_sb3 import EnvironmentName
+from rl_zoo3.utils import get_latest_run_id
 
-from sb3_tdmpc import TDMPC2
+from sb3_tdmpc import compare
 
-# RL-Zoo's tuned SAC hyperparameters (rl_zoo3/hyperparams/sac.yml) for the envs this benchmark is run on.
-SAC_ZOO_HYPERPARAMS: dict[str, dict[str, Any]] = {
-    "Pendulum-v1": dict(learning_rate=1e-3),
-}
-
-
-def run_one(algo: str, env_id: str, seed: int, steps: int, eval_freq: int, eval_episodes: int, threads: int) -> dict:
-    """Train one seed and return its evaluation curve."""
-    th.set_num_threads(threads)
-    env = make_vec_env(env_id, n_envs=1, seed=seed)
-    eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 1000)
-    if algo == "tdmpc2":
-        model = TDMPC2("MlpPolicy", env, seed=seed)
-    elif algo == "sac":
-        model = SAC("MlpPolicy", env, seed=seed, **SAC_ZOO_HYPERPARAMS.get(env_id, {}))
-    else:
-        raise ValueError(f"Unknown algo {algo!r}: use tdmpc2 or sac.")
-    evaluation = EvalCallback(eval_env, eval_freq=eval_freq, n_eval_episodes=eval_episodes, deterministic=True, verbose=0)
-    start = time.perf_counter()
-    model.learn(steps, callback=evaluation)
-    return {
-        "algo": algo,
-        "seed": seed,
-        "steps": [int(s) for s in evaluation.evaluations_timesteps],
-        "mean_return": [float(np.mean(r)) for r in evaluation.evaluations_results],
-        "wall_time_s": time.perf_counter() - start,
-    }
-
-
-def summarise(runs: list[dict]) -> dict[str, dict[int, tuple[float, float]]]:
-    """Mean and std over seeds of the evaluation return, per algorithm and evaluation step."""
-    table: dict[str, dict[int, list[float]]] = {}
-    for run in runs:
-        for step, value in zip(run["steps"], run["mean_return"], strict=True):
-            table.setdefault(run["algo"], {}).setdefault(step, []).append(value)
-    return {algo: {s: (float(np.mean(v)), float(np.std(v))) for s, v in sorted(c.items())} for algo, c in table.items()}
+RESULTS_DIR = Path(__file__).parent / "results"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
     parser.add_argument("--algos", nargs="+", default=["tdmpc2", "sac"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--jobs", type=int, default=1, help="seeds trained in parallel processes (1 torch thread each)")
-    parser.add_argument("--output", type=Path, default=None, help="JSON file (default benchmarks/results/learning_<env>.json)")
+    parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel")
+    parser.add_argument("-f", "--log-folder", default="logs/benchmarks")
+    parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
     args = parser.parse_args()
 
-    jobs = [(a, args.env, s, args.steps, args.eval_freq, args.eval_episodes) for a in args.algos for s in args.seeds]
-    if args.jobs > 1:
-        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
-            runs = pool.starmap(run_one, [(*job, 1) for job in jobs])
-    else:
-        runs = [run_one(*job, th.get_num_threads()) for job in jobs]
+    compare_argv = ["--algos", *args.algos, "--env", args.env, "--seeds", str(args.seeds), "-n", str(args.steps)]
+    compare_argv += ["--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
+    compare_argv += ["--jobs", str(args.jobs), "-f", args.log_folder, "--verbose", "0"]
+    compare_args = compare.parse_args(compare_argv)
+    env_name = EnvironmentName(args.env)
+    start = time.time()
+    runs = compare.train_all(compare_args, env_name)
+    wall_time_s = time.time() - start
+    compare_folder = f"{args.log_folder}/compare"
+    report_dir = Path(compare_folder) / f"{env_name}_{get_latest_run_id(compare_folder, env_name) + 1}"
+    png_path, table_path = compare.write_report(compare_args, runs, env_name, report_dir)
 
-    summary = summarise(runs)
-    steps = sorted({s for curve in summary.values() for s in curve})
-    print(f"{args.env}: mean eval return over seeds {args.seeds} ({args.eval_episodes} episodes, deterministic)")
-    print("| step | " + " | ".join(summary) + " |")
-    print("|---" * (len(summary) + 1) + "|")
-    for step in steps:
-        cells = [f"{summary[a][step][0]:.1f} ± {summary[a][step][1]:.1f}" if step in summary[a] else "" for a in summary]
-        print(f"| {step} | " + " | ".join(cells) + " |")
-    for algo in summary:
-        wall = [r["wall_time_s"] for r in runs if r["algo"] == algo]
-        print(f"{algo}: {np.mean(wall):.0f} s wall time per seed")
+    curves = {algo: compare.load_curves(algo, run_dirs, "reward") for algo, run_dirs in runs.items()}
+    print(f"\n{args.env}: mean ± std over {args.seeds} seeds of the eval return", end=" ")
+    print(f"({args.eval_episodes} episodes, deterministic)")
+    print("| step | " + " | ".join(curves) + " |")
+    print("|---" * (len(curves) + 1) + "|")
+    steps = curves[args.algos[0]].timesteps
+    for index, step in enumerate(steps):
+        cells = [f"{c.scores[:, index].mean():.1f} ± {c.scores[:, index].std():.1f}" for c in curves.values()]
+        print(f"| {int(step)} | " + " | ".join(cells) + " |")
+    print(f"total wall time {wall_time_s / 60:.1f} min ({args.jobs} parallel runs); curves {png_path}, table {table_path}")
 
-    output = args.output or Path(__file__).parent / "results" / f"learning_{args.env}.json"
+    output = args.output or RESULTS_DIR / f"learning_{env_name}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"machine": platform.processor() or platform.machine(), "cpus": multiprocessing.cpu_count()}
-    meta["torch"] = th.__version__
-    output.write_text(json.dumps({"args": vars(args) | {"output": str(output)}, "meta": meta, "runs": runs}, indent=2))
+    result = {
+        "command": vars(args) | {"output": str(output)},
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
+        "wall_time_s": wall_time_s,
+        "curves": {
+            algo: {"steps": c.timesteps.tolist(), "per_seed": c.scores.tolist(), "mean": np.mean(c.scores, 0).tolist()}
+            for algo, c in curves.items()
+        },
+        "runs": {algo: [str(path) for path in paths] for algo, paths in runs.items()},
+    }
+    output.write_text(json.dumps(result, indent=2))
     print(f"results written to {output}")
 
 

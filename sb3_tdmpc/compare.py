@@ -77,6 +77,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--n-eval-envs", type=int, default=1, help="Evaluation environments (train command flag)")
     parser.add_argument("-P", "--progress", action="store_true", help="Show each run's progress bar (needs tqdm and rich)")
     parser.add_argument("--verbose", type=int, default=1, help="Verbosity of the training runs")
+    parser.add_argument("--jobs", type=int, default=1, help="Runs trained in parallel (each gets cpu_count // jobs threads)")
     parser.add_argument("--train-args", default="", help='Extra train flags for every algorithm, e.g. "--num-threads 1"')
     parser.add_argument(
         "--algo-args",
@@ -109,7 +110,11 @@ def train_command(args: argparse.Namespace, algo: str, seed: int) -> list[str]:
         command += ["-n", str(args.n_timesteps)]
     if args.progress:
         command.append("-P")
-    command += shlex.split(args.train_args)
+    extra_args = shlex.split(args.train_args)
+    if args.jobs > 1 and "--num-threads" not in extra_args:
+        # parallel runs share the CPU cores instead of each using all of them
+        command += ["--num-threads", str(max(1, (os.cpu_count() or 1) // args.jobs))]
+    command += extra_args
     for name, extra in args.algo_args:
         if name == algo:
             command += shlex.split(extra)
@@ -118,24 +123,37 @@ def train_command(args: argparse.Namespace, algo: str, seed: int) -> list[str]:
 
 def train_all(args: argparse.Namespace, env_name: EnvironmentName) -> dict[str, list[Path]]:
     """
-    Train every algorithm on every seed, one run after the other (so the zoo's run ids do not race).
+    Train every algorithm on every seed, ``--jobs`` runs at a time. A run is started only once the previous one has
+    created its folder, so the zoo's run ids never race.
 
     :return: the run folders of each algorithm
     """
     jobs = [(algo, seed) for algo in args.algos for seed in range(args.seeds)]
     runs: dict[str, list[Path]] = {algo: [] for algo in args.algos}
+    running: list[tuple[subprocess.Popen, list[str], Path]] = []
     start = time.time()
-    for index, (algo, seed) in enumerate(jobs):
-        expected_dir = run_dir(args.log_folder, algo, env_name, get_latest_run_id(f"{args.log_folder}/{algo}", env_name) + 1)
-        elapsed = time.time() - start
-        eta = f", about {elapsed / index * (len(jobs) - index) / 60:.1f} min left" if index > 0 else ""
-        print(f"=== [{index + 1}/{len(jobs)}] {algo} seed {seed} -> {expected_dir} ({elapsed / 60:.1f} min elapsed{eta})")
-        command = train_command(args, algo, seed)
-        if subprocess.run(command).returncode != 0:
+
+    def wait_for_one() -> None:
+        process, command, expected_dir = running.pop(0)
+        if process.wait() != 0:
             raise RuntimeError(f"Training run failed: {shlex.join(command)}")
         if not (expected_dir / "evaluations.npz").is_file():
             raise RuntimeError(f"{expected_dir} has no evaluations.npz: was --eval-freq larger than the budget?")
+
+    for index, (algo, seed) in enumerate(jobs):
+        if len(running) >= args.jobs:
+            wait_for_one()
+        expected_dir = run_dir(args.log_folder, algo, env_name, get_latest_run_id(f"{args.log_folder}/{algo}", env_name) + 1)
+        elapsed = time.time() - start
+        print(f"=== [{index + 1}/{len(jobs)}] {algo} seed {seed} -> {expected_dir} ({elapsed / 60:.1f} min elapsed)")
+        command = train_command(args, algo, seed)
+        process = subprocess.Popen(command)
+        running.append((process, command, expected_dir))
         runs[algo].append(expected_dir)
+        while args.jobs > 1 and not expected_dir.exists() and process.poll() is None:
+            time.sleep(0.5)
+    while running:
+        wait_for_one()
     print(f"=== {len(jobs)} runs done in {(time.time() - start) / 60:.1f} min")
     return runs
 

@@ -276,6 +276,8 @@ def check_compare_output(tmp_path: Path, result: subprocess.CompletedProcess, al
 SAC_COMPARE = ["--algos", "sac", "--env", "dmc/cartpole-swingup-v0", "--seeds", "2", "-n", "200", "--eval-freq", "100"]
 SAC_COMPARE += ["--eval-episodes", "1", "-f", "logs", "--paper-results", str(PAPER_RESULTS)]
 SAC_COMPARE += ["--algo-args", "sac", shlex.join(SAC_TINY)]
+# Two runs in parallel: the second starts once the first has created its run folder (no run-id race).
+SAC_COMPARE += ["--jobs", "2"]
 
 
 @pytest.fixture(scope="module")
