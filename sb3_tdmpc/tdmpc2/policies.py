@@ -224,7 +224,7 @@ class TDMPC2Policy(BasePolicy):
         """Warm-start means of ``n_envs`` environments at episode start (zeros)."""
         return np.zeros((n_envs, self.planner_config.horizon, self.world_model.action_dim), dtype=np.float32)
 
-    def _warm_start_from_state(self, state: Any, n_envs: int, episode_start: np.ndarray | None) -> th.Tensor:
+    def warm_start_from_state(self, state: Any, n_envs: int, episode_start: np.ndarray | None) -> th.Tensor:
         """Validate the ``state`` passed to ``predict`` and zero the rows of environments that start an episode."""
         expected = (n_envs, self.planner_config.horizon, self.world_model.action_dim)
         if state is None:
@@ -263,7 +263,7 @@ class TDMPC2Policy(BasePolicy):
             )
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
         first = next(iter(obs_tensor.values())) if isinstance(obs_tensor, dict) else obs_tensor
-        warm_start = self._warm_start_from_state(state, first.shape[0], episode_start)
+        warm_start = self.warm_start_from_state(state, first.shape[0], episode_start)
         result = self.plan(obs_tensor, warm_start, explore=not deterministic, deterministic=deterministic)
         actions = self.unscale_action(result.action.cpu().numpy().reshape(-1, *self.action_space.shape))  # type: ignore[misc]
         if not vectorized_env:

@@ -306,7 +306,7 @@ class TDMPC2(OffPolicyAlgorithm):
             start = time.perf_counter()
             obs_tensor, _ = self.policy.obs_to_tensor(self._last_obs)  # type: ignore[arg-type]
             self.policy.set_training_mode(False)
-            warm_start = self.policy._warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
+            warm_start = self.policy.warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
             result = self.policy.plan(obs_tensor, warm_start, explore=True)
             buffer_action = result.action.cpu().numpy()
             self._warm_start_mean = result.warm_start_mean.cpu().numpy()
