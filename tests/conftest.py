@@ -56,3 +56,25 @@ class DictObsEnv(gym.Env):
 @pytest.fixture
 def pendulum() -> gym.Env:
     return gym.make("Pendulum-v1")
+
+
+class ImageObsEnv(gym.Env):
+    """A 1-D point rendered as a bright column in a 40x40 RGB image (channel-last, like most pixel envs)."""
+
+    observation_space = spaces.Box(0, 255, (40, 40, 3), np.uint8)
+    action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    def _obs(self) -> np.ndarray:
+        image = np.zeros((40, 40, 3), np.uint8)
+        image[:, int(np.clip(self.position, 0, 39))] = 255
+        return image
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.position, self.steps = float(self.np_random.integers(0, 40)), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.position = float(np.clip(self.position + 2 * float(action[0]), 0, 39))
+        self.steps += 1
+        return self._obs(), -abs(self.position - 20) / 20, False, self.steps >= 25, {}

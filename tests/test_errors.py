@@ -48,8 +48,14 @@ def test_box_obs_with_multi_input_policy():
 def test_image_obs_with_mlp_policy():
     env = gym.make("Pendulum-v1")
     env.observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
-    with pytest.raises(ValueError, match="image observations"):
+    with pytest.raises(ValueError, match=r"image observations.*CnnPolicy"):
         TDMPC2("MlpPolicy", env, **small_kwargs())
+    with pytest.raises(ValueError, match="'CnnPolicy' needs image observations"):
+        TDMPC2("CnnPolicy", "Pendulum-v1", **small_kwargs())
+    small_images = gym.make("Pendulum-v1")
+    small_images.observation_space = spaces.Box(0, 255, (3, 32, 32), np.uint8)
+    with pytest.raises(ValueError, match="at least 39x39 pixels"):
+        TDMPC2("CnnPolicy", small_images, **small_kwargs())
 
 
 def test_buffer_too_small_for_a_window():

@@ -3,13 +3,15 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import get_linear_fn
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
-from tests.conftest import DictObsEnv, small_kwargs
+from sb3_tdmpc.common.encoders import random_shift
+from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs
 
 
 def test_learn_pendulum_updates_parameters():
@@ -119,3 +121,32 @@ def test_gym_env_is_wrapped_and_asymmetric_bounds():
     for _ in range(5):
         action, _ = model.predict(obs)
         assert 0.0 <= action[0] <= 3.0
+
+
+def test_image_observations_cnn_policy(tmp_path):
+    model = TDMPC2(
+        "CnnPolicy",
+        ImageObsEnv(),
+        seed=0,
+        **small_kwargs(
+            learning_starts=30, policy_kwargs=dict(model_size=1, latent_dim=16, mlp_dim=32, num_q=2, num_channels=8)
+        ),
+    )
+    # SB3 transposes channel-last images; the conv encoder sees (C, H, W)
+    assert model.observation_space.shape == (3, 40, 40)
+    model.learn(60)
+    obs, _ = ImageObsEnv().reset(seed=1)
+    action, _ = model.predict(obs.transpose(2, 0, 1), deterministic=True)
+    model.save(tmp_path / "cnn")
+    loaded = TDMPC2.load(tmp_path / "cnn")
+    np.testing.assert_allclose(loaded.predict(obs.transpose(2, 0, 1), deterministic=True)[0], action, atol=1e-6)
+
+
+def test_random_shift_moves_whole_images_by_at_most_pad():
+    images = th.zeros(64, 1, 8, 8)
+    images[:, :, 4, 4] = 1.0
+    shifted = random_shift(images, pad=2, generator=th.Generator().manual_seed(0))
+    assert shifted.shape == images.shape
+    rows, cols = (shifted[:, 0] == 1).nonzero()[:, 1], (shifted[:, 0] == 1).nonzero()[:, 2]
+    assert th.all((rows - 4).abs() <= 2) and th.all((cols - 4).abs() <= 2)
+    assert len(set(zip(rows.tolist(), cols.tolist(), strict=True))) > 5  # different offsets per image

@@ -57,3 +57,65 @@ class StateEncoder(nn.Module):
             assert isinstance(obs, th.Tensor)
             x = obs.flatten(start_dim=obs.dim() - self.obs_ndim[""]) if self.obs_ndim[""] != 1 else obs
         return self.body(x)
+
+
+def random_shift(images: th.Tensor, pad: int, generator: th.Generator | None = None) -> th.Tensor:
+    """
+    Random-shift augmentation (DrQ, used by TD-MPC2 for pixels): replicate-pad by ``pad`` pixels, then crop back to
+    the original size at a random offset per image.
+
+    :param images: (N, C, H, W) float images
+    :param pad: maximum shift in pixels
+    :param generator: random generator (None: global RNG)
+    :return: shifted images, same shape
+    """
+    n, _, height, width = images.shape
+    padded = th.nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")
+    offsets = th.randint(0, 2 * pad + 1, (n, 2), device=images.device, generator=generator)
+    rows = (th.arange(height, device=images.device) + offsets[:, :1])[:, None, :, None]  # (N, 1, H, 1)
+    cols = (th.arange(width, device=images.device) + offsets[:, 1:])[:, None, None, :]  # (N, 1, 1, W)
+    batch = th.arange(n, device=images.device)[:, None, None, None]
+    channels = th.arange(images.shape[1], device=images.device)[None, :, None, None]
+    return padded[batch, channels, rows, cols]
+
+
+class PixelEncoder(nn.Module):
+    """
+    TD-MPC2's pixel encoder body: random shift (training only), pixels centred to [-0.5, 0.5], then
+    ``Conv(7, s2) -> ReLU -> Conv(5, s2) -> ReLU -> Conv(3, s2) -> ReLU -> Conv(3, s1)`` flattened. The world model
+    adds the normed SimNorm output block, so any image size maps to ``latent_dim``.
+
+    :param observation_space: channel-first image Box (SB3 transposes channel-last images)
+    :param num_channels: channels of every conv layer
+    :param shift_pad: maximum random shift in pixels (0 disables the augmentation)
+    """
+
+    def __init__(self, observation_space: spaces.Box, num_channels: int = 32, shift_pad: int = 4):
+        super().__init__()
+        in_channels, height, width = observation_space.shape
+        if min(height, width) < 39:
+            raise ValueError(
+                f"TDMPC2 'CnnPolicy' needs images of at least 39x39 pixels for its conv stack, got {height}x{width} "
+                "(TD-MPC2 uses 64x64): resize the observations, e.g. with gymnasium.wrappers.ResizeObservation."
+            )
+        self.shift_pad = shift_pad
+        self.convs = nn.Sequential(
+            nn.Conv2d(in_channels, num_channels, 7, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(num_channels, num_channels, 5, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(num_channels, num_channels, 3, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(num_channels, num_channels, 3, stride=1),
+            nn.Flatten(),
+        )
+        with th.no_grad():
+            self.out_dim = int(self.convs(th.zeros(1, *observation_space.shape)).shape[1])
+
+    def forward(self, images: th.Tensor) -> th.Tensor:
+        """:param images: (..., C, H, W) images already scaled to [0, 1] by SB3's preprocessing"""
+        leading_shape = images.shape[:-3]
+        x = images.reshape(-1, *images.shape[-3:])
+        if self.training and self.shift_pad > 0:
+            x = random_shift(x, self.shift_pad)
+        return self.convs(x - 0.5).view(*leading_shape, -1)

@@ -9,7 +9,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
-from sb3_tdmpc.common.encoders import StateEncoder
+from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
 from sb3_tdmpc.common.world_model import WorldModel
 
@@ -25,6 +25,13 @@ MODEL_SIZES: dict[int, dict[str, int]] = {
 
 def _check_observation_space(observation_space: spaces.Space, policy_name: str) -> None:
     """Raise a clear error for observation spaces the policy cannot encode."""
+    if policy_name == "CnnPolicy":
+        if not (isinstance(observation_space, spaces.Box) and is_image_space(observation_space)):
+            raise ValueError(
+                f"TDMPC2 'CnnPolicy' needs image observations (uint8 Box of shape (C, H, W) or (H, W, C)), got "
+                f"{observation_space}: use 'MlpPolicy' for vectors."
+            )
+        return
     if policy_name == "MultiInputPolicy":
         if not isinstance(observation_space, spaces.Dict):
             raise ValueError(
@@ -41,10 +48,7 @@ def _check_observation_space(observation_space: spaces.Space, policy_name: str) 
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"TDMPC2 needs Box observations, got {observation_space}.")
     if is_image_space(observation_space, check_channels=False):
-        raise ValueError(
-            f"TDMPC2 'MlpPolicy' got image observations {observation_space}; pixel observations are not supported yet: "
-            "use state observations (or flatten them yourself into a float Box)."
-        )
+        raise ValueError(f"TDMPC2 'MlpPolicy' got image observations {observation_space}: use 'CnnPolicy'.")
 
 
 class TDMPC2Policy(BasePolicy):
@@ -70,7 +74,8 @@ class TDMPC2Policy(BasePolicy):
     :param log_std_max: upper bound of the policy prior log-std
     :param episodic: build the termination head (set by the algorithm)
     :param enc_lr_scale: learning-rate multiplier of the encoder (set by the algorithm)
-    :param normalize_images: unused (no pixel encoder yet), kept for SB3's policy interface
+    :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
+    :param normalize_images: scale uint8 images to [0, 1] (CnnPolicy)
     :param optimizer_class: optimizer of the world model and of the policy prior
     :param optimizer_kwargs: extra arguments of the world-model optimizer
     :param pi_optimizer_kwargs: extra arguments of the policy-prior optimizer (default ``eps=1e-5``)
@@ -99,6 +104,7 @@ class TDMPC2Policy(BasePolicy):
         log_std_max: float = 2.0,
         episodic: bool = False,
         enc_lr_scale: float = 0.3,
+        num_channels: int = 32,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -132,12 +138,13 @@ class TDMPC2Policy(BasePolicy):
         self.log_std_max = log_std_max
         self.episodic = episodic
         self.enc_lr_scale = enc_lr_scale
+        self.num_channels = num_channels
         self.pi_optimizer_kwargs = {"eps": 1e-5} if pi_optimizer_kwargs is None else pi_optimizer_kwargs
         self.planner_config = MPPIConfig()
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
-        encoder = StateEncoder(self.observation_space, self.enc_dim, self.num_enc_layers)  # type: ignore[arg-type]
+        encoder = self.make_encoder()
         self.world_model = WorldModel(
             encoder,
             encoder.out_dim,
@@ -174,6 +181,10 @@ class TDMPC2Policy(BasePolicy):
             **self.pi_optimizer_kwargs,
         )
 
+    def make_encoder(self) -> StateEncoder | PixelEncoder:
+        """The observation-space-specific part of the encoder (vectors and dicts of vectors)."""
+        return StateEncoder(self.observation_space, self.enc_dim, self.num_enc_layers)  # type: ignore[arg-type]
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
@@ -193,6 +204,7 @@ class TDMPC2Policy(BasePolicy):
             log_std_max=self.log_std_max,
             episodic=self.episodic,
             enc_lr_scale=self.enc_lr_scale,
+            num_channels=self.num_channels,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             pi_optimizer_kwargs=self.pi_optimizer_kwargs,
@@ -285,5 +297,15 @@ class TDMPC2MultiInputPolicy(TDMPC2Policy):
     policy_name: ClassVar[str] = "MultiInputPolicy"
 
 
+class TDMPC2CnnPolicy(TDMPC2Policy):
+    """TD-MPC2 policy for image observations: TD-MPC2's conv encoder with random-shift augmentation."""
+
+    policy_name: ClassVar[str] = "CnnPolicy"
+
+    def make_encoder(self) -> PixelEncoder:
+        return PixelEncoder(self.observation_space, self.num_channels)  # type: ignore[arg-type]
+
+
 MlpPolicy = TDMPC2Policy
+CnnPolicy = TDMPC2CnnPolicy
 MultiInputPolicy = TDMPC2MultiInputPolicy

@@ -17,7 +17,7 @@ from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuf
 from sb3_tdmpc.common.distributional import soft_ce
 from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length
 from sb3_tdmpc.common.planner import MPPIConfig
-from sb3_tdmpc.tdmpc2.policies import MlpPolicy, MultiInputPolicy, TDMPC2Policy
+from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 SelfTDMPC2 = TypeVar("SelfTDMPC2", bound="TDMPC2")
 
@@ -29,7 +29,7 @@ class TDMPC2(OffPolicyAlgorithm):
     With ``policy_constraint=True``, the policy prior is also kept close to the planner's action distribution as in
     TD-M(PC)^2 (Lin et al., 2025, https://arxiv.org/abs/2502.03550).
 
-    :param policy: policy to use ("MlpPolicy" or "MultiInputPolicy")
+    :param policy: policy to use ("MlpPolicy", "CnnPolicy" or "MultiInputPolicy")
     :param env: environment to learn from (Gymnasium env, VecEnv or registered id)
     :param learning_rate: learning rate of both optimizers (the encoder uses ``enc_lr_scale`` times it); may be a schedule
     :param buffer_size: replay buffer size (transitions, all envs together)
@@ -77,6 +77,7 @@ class TDMPC2(OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: TDMPC2Policy
