@@ -33,12 +33,22 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel")
     parser.add_argument("-f", "--log-folder", default="logs/benchmarks")
+    parser.add_argument(
+        "--algo-args",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("ALGO", "ARGS"),
+        help='extra train flags of one algorithm, e.g. tdmpc2 "-params policy_kwargs:dict(model_size=1)"',
+    )
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
     args = parser.parse_args()
 
     compare_argv = ["--algos", *args.algos, "--env", args.env, "--seeds", str(args.seeds), "-n", str(args.steps)]
     compare_argv += ["--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
     compare_argv += ["--jobs", str(args.jobs), "-f", args.log_folder, "--verbose", "0"]
+    for algo, extra in args.algo_args:
+        compare_argv += ["--algo-args", algo, extra]
     compare_args = compare.parse_args(compare_argv)
     env_name = EnvironmentName(args.env)
     start = time.time()

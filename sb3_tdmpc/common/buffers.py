@@ -347,11 +347,12 @@ class _SequenceWindowMixin:
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> Any:
         """
-        Sample windows of ``horizon`` consecutive transitions.
+        Sample windows of ``horizon`` consecutive transitions, uniformly among all valid windows.
 
-        :param batch_size: Number of windows
+        :param batch_size: Number of windows ``B``
         :param env: associated VecNormalize to normalize the observations/rewards when sampling
-        :return: Time-major samples (see :class:`SequenceReplayBufferSamples`)
+        :return: Time-major samples (:class:`SequenceReplayBufferSamples`, or :class:`DictSequenceReplayBufferSamples`
+            for Dict observations)
         """
         start_rows, env_indices = self._sample_window_starts(batch_size)
         return self._get_samples(start_rows, env=env, env_indices=env_indices)  # type: ignore[attr-defined]
@@ -474,16 +475,6 @@ class SequenceReplayBuffer(_SequenceWindowMixin, ReplayBuffer):
         super().add(obs, next_obs, action, reward, done, infos)
         self._record_transition(row, was_full, planner_mean, planner_std)
 
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> SequenceReplayBufferSamples:
-        """
-        Sample windows of ``horizon`` consecutive transitions, uniformly among all valid windows.
-
-        :param batch_size: Number of windows ``B``
-        :param env: associated VecNormalize to normalize the observations/rewards when sampling
-        :return: Time-major samples (see :class:`SequenceReplayBufferSamples`)
-        """
-        return super().sample(batch_size, env=env)
-
     def _get_samples(  # type: ignore[override]
         self,
         batch_inds: np.ndarray,
@@ -602,18 +593,6 @@ class DictSequenceReplayBuffer(_SequenceWindowMixin, DictReplayBuffer):
         row, was_full = self.pos, self.full
         super().add(obs, next_obs, action, reward, done, infos)
         self._record_transition(row, was_full, planner_mean, planner_std)
-
-    def sample(  # type: ignore[override]
-        self, batch_size: int, env: VecNormalize | None = None
-    ) -> DictSequenceReplayBufferSamples:
-        """
-        Sample windows of ``horizon`` consecutive transitions, uniformly among all valid windows.
-
-        :param batch_size: Number of windows ``B``
-        :param env: associated VecNormalize to normalize the observations/rewards when sampling
-        :return: Time-major samples (see :class:`DictSequenceReplayBufferSamples`)
-        """
-        return super().sample(batch_size, env=env)
 
     def _get_samples(  # type: ignore[override]
         self,
