@@ -23,6 +23,12 @@ from sb3_tdmpc import compare
 RESULTS_DIR = Path(__file__).parent / "results"
 
 
+def training_time_s(run_dir: Path) -> float:
+    """Seconds from the start of a zoo run to its last finished training episode (``t`` column of the monitor file)."""
+    monitor = next(run_dir.glob("*monitor.csv"))
+    return float(np.loadtxt(monitor, delimiter=",", skiprows=2, usecols=2, ndmin=1)[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
@@ -41,6 +47,7 @@ def main() -> None:
         metavar=("ALGO", "ARGS"),
         help='extra train flags of one algorithm, e.g. tdmpc2 "-params policy_kwargs:dict(model_size=1)"',
     )
+    parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
     args = parser.parse_args()
 
@@ -52,7 +59,7 @@ def main() -> None:
     compare_args = compare.parse_args(compare_argv)
     env_name = EnvironmentName(args.env)
     start = time.time()
-    runs = compare.train_all(compare_args, env_name)
+    runs = compare.latest_runs(compare_args, env_name) if args.plot_only else compare.train_all(compare_args, env_name)
     wall_time_s = time.time() - start
     compare_folder = f"{args.log_folder}/compare"
     report_dir = Path(compare_folder) / f"{env_name}_{get_latest_run_id(compare_folder, env_name) + 1}"
@@ -67,6 +74,9 @@ def main() -> None:
     for index, step in enumerate(steps):
         cells = [f"{c.scores[:, index].mean():.1f} ± {c.scores[:, index].std():.1f}" for c in curves.values()]
         print(f"| {int(step)} | " + " | ".join(cells) + " |")
+    run_times = {algo: [training_time_s(path) for path in paths] for algo, paths in runs.items()}
+    for algo, times in run_times.items():
+        print(f"{algo}: {np.mean(times) / 60:.1f} min of training per run (monitor.csv)")
     print(f"total wall time {wall_time_s / 60:.1f} min ({args.jobs} parallel runs); curves {png_path}, table {table_path}")
 
     output = args.output or RESULTS_DIR / f"learning_{env_name}.json"
@@ -75,6 +85,7 @@ def main() -> None:
         "command": vars(args) | {"output": str(output)},
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
         "wall_time_s": wall_time_s,
+        "training_time_s_per_run": run_times,
         "curves": {
             algo: {"steps": c.timesteps.tolist(), "per_seed": c.scores.tolist(), "mean": np.mean(c.scores, 0).tolist()}
             for algo, c in curves.items()
