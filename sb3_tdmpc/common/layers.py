@@ -1,16 +1,106 @@
 """Building blocks of the TD-MPC2 world model: LayerNorm+Mish MLPs, SimNorm and a batched Q-ensemble."""
 
 import math
+from typing import Any
 
 import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+# Speed notes (CPU, eager PyTorch). ``F.mish`` and ``F.softmax`` over groups of 8 cost as much as the matmuls of the
+# world model: the first evaluates log1p/tanh per element, the second runs one short reduction per group. ``mish``
+# and ``simnorm`` below give the same values (within float rounding) with a few vectorised passes of cheap ops, and
+# explicit backward formulas that keep autograd from saving every intermediate.
+
+
+def _mish_reciprocal(x: th.Tensor) -> th.Tensor:
+    """``r = 1 / ((1 + e^x)^2 + 1)``, so that ``tanh(softplus(x)) = 1 - 2r`` (e^x = inf gives r = 0: no NaN)."""
+    d = x.exp().add_(1)
+    return d.mul_(d).add_(1).reciprocal_()
+
+
+class _MishFunction(th.autograd.Function):
+    """Mish with the derivative ``1 - 2r + 4 x sigmoid(x) r (1 - r)`` written out; saves ``x`` and ``r``."""
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor) -> th.Tensor:
+        r = _mish_reciprocal(x)
+        ctx.save_for_backward(x, r)
+        return th.addcmul(x, x, r, value=-2)
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> th.Tensor:
+        x, r = ctx.saved_tensors
+        silu_r = F.silu(x).mul_(th.addcmul(r, r, r, value=-1))  # x sigmoid(x) r (1 - r)
+        return th.addcmul(grad, grad, r, value=-2).addcmul_(grad, silu_r, value=4)
+
+
+def mish(x: th.Tensor) -> th.Tensor:
+    """
+    Mish ``x * tanh(softplus(x))``, equal to :func:`torch.nn.functional.mish` within float rounding, computed as
+    ``x - 2x / ((1 + e^x)^2 + 1)`` (5 cheap elementwise passes instead of log1p and tanh).
+
+    :param x: any tensor
+    :return: tensor of the same shape
+    """
+    if th.compiler.is_compiling():
+        return F.mish(x)  # torch.compile fuses the plain formula into one loop
+    if x.requires_grad and th.is_grad_enabled():
+        return _MishFunction.apply(x)
+    r = _mish_reciprocal(x)
+    return th.addcmul(x, x, r, value=-2, out=r)
+
+
+class Mish(nn.Module):
+    """:func:`mish` as a module (drop-in for ``nn.Mish``)."""
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return mish(x)
+
+
+def _group_softmax(x: th.Tensor) -> th.Tensor:
+    """Softmax over the last dimension, computed like ``F.softmax``: ``exp(x - max) / sum(exp(x - max))``."""
+    e = (x - x.amax(dim=-1, keepdim=True)).exp_()
+    return e.div_(e.sum(dim=-1, keepdim=True))
+
+
+class _GroupSoftmaxFunction(th.autograd.Function):
+    """Softmax over the last dimension with the backward ``y * (g - sum(g * y))``; saves only the output."""
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor) -> th.Tensor:
+        y = _group_softmax(x)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> th.Tensor:
+        (y,) = ctx.saved_tensors
+        gy = grad * y
+        return th.addcmul(gy, y, gy.sum(dim=-1, keepdim=True), value=-1)
+
+
+def simnorm(x: th.Tensor, simnorm_dim: int) -> th.Tensor:
+    """
+    Softmax over each group of ``simnorm_dim`` consecutive features, equal to
+    ``F.softmax(x.view(..., -1, simnorm_dim), dim=-1)`` within float rounding but several times faster for small
+    groups on CPU (a handful of vectorised passes instead of one short softmax per group).
+
+    :param x: (..., features), features a multiple of ``simnorm_dim``
+    :return: tensor of the same shape
+    """
+    groups = x.reshape(*x.shape[:-1], -1, simnorm_dim)
+    if th.compiler.is_compiling():
+        return F.softmax(groups, dim=-1).view(x.shape)
+    if x.requires_grad and th.is_grad_enabled():
+        return _GroupSoftmaxFunction.apply(groups).view(x.shape)
+    return _group_softmax(groups).view(x.shape)
+
 
 class SimNorm(nn.Module):
     """
     Simplicial normalisation (TD-MPC2, Sec. 3): split the vector into groups of ``simnorm_dim``
-    and apply a softmax to each group.
+    and apply a softmax to each group (see :func:`simnorm`).
 
     :param simnorm_dim: size of each group
     """
@@ -20,11 +110,47 @@ class SimNorm(nn.Module):
         self.simnorm_dim = simnorm_dim
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        shape = x.shape
-        return F.softmax(x.view(*shape[:-1], -1, self.simnorm_dim), dim=-1).view(shape)
+        return simnorm(x, self.simnorm_dim)
 
     def extra_repr(self) -> str:
         return f"simnorm_dim={self.simnorm_dim}"
+
+
+def _dropped_positions(numel: int, p: float) -> th.Tensor:
+    """
+    Indices of the elements that a Bernoulli(``p``) dropout drops among ``numel``: the gaps between consecutive dropped
+    elements of an i.i.d. Bernoulli sequence are Geometric(``p``), so about ``p * numel`` random draws replace
+    ``numel`` (the CPU generator draws about 10 ns per number).
+    """
+    expected = numel * p
+    chunk = int(expected + 6 * math.sqrt(expected) + 16)  # enough gaps in all but ~1e-9 of the calls
+    ends = th.empty(0, dtype=th.float64)
+    last = 0.0
+    while last <= numel:
+        gaps = th.empty(chunk, dtype=th.float64).geometric_(p)
+        ends = th.cat([ends, gaps.cumsum_(0).add_(last)])
+        last = float(ends[-1])
+    return ends[ends <= numel].long().sub_(1)
+
+
+def dropout(x: th.Tensor, p: float, training: bool) -> th.Tensor:
+    """
+    ``F.dropout(x, p, training)``. On CPU with a small ``p`` the mask is built from the positions of the dropped
+    elements (:func:`_dropped_positions`), ten times faster than drawing one Bernoulli number per element; the
+    distribution of the mask is the same.
+
+    :param x: input
+    :param p: probability of dropping an element
+    :param training: apply dropout (False: identity)
+    :return: tensor of the same shape
+    """
+    if not training or p == 0:
+        return x
+    if x.device.type != "cpu" or p > 0.05 or th.compiler.is_compiling():
+        return F.dropout(x, p, training)
+    mask = th.full(x.shape, 1 / (1 - p), dtype=x.dtype, device=x.device)
+    mask.view(-1).index_fill_(0, _dropped_positions(x.numel(), p), 0.0)
+    return x * mask
 
 
 def normed_linear(in_dim: int, out_dim: int, dropout: float = 0.0, activation: nn.Module | None = None) -> nn.Sequential:
@@ -40,7 +166,7 @@ def normed_linear(in_dim: int, out_dim: int, dropout: float = 0.0, activation: n
     block: list[nn.Module] = [nn.Linear(in_dim, out_dim)]
     if dropout > 0:
         block.append(nn.Dropout(dropout))
-    block += [nn.LayerNorm(out_dim), activation if activation is not None else nn.Mish()]
+    block += [nn.LayerNorm(out_dim), activation if activation is not None else Mish()]
     return nn.Sequential(*block)
 
 
@@ -67,6 +193,42 @@ def mlp(
     return nn.Sequential(*layers)
 
 
+def linear_on_cat(linear: nn.Linear, z: th.Tensor, a: th.Tensor) -> th.Tensor:
+    """
+    ``linear(th.cat([z, a], -1))``, where the leading dimensions of ``z`` and ``a`` may broadcast against each other.
+    When they differ (one latent shared by many actions, as at the first planning step) the weight is split into
+    its ``z`` and ``a`` columns, so that the shared latent is multiplied once: ``z @ W_z.T + (a @ W_a.T + b)``.
+
+    :param linear: layer whose input is ``cat([z, a])``
+    :param z: (..., z_dim)
+    :param a: (..., a_dim)
+    :return: (broadcast leading dims, out_features)
+    """
+    if z.shape[:-1] == a.shape[:-1]:
+        return linear(th.cat([z, a], dim=-1))
+    weight_z, weight_a = linear.weight.split([z.shape[-1], a.shape[-1]], dim=1)
+    return F.linear(a, weight_a, linear.bias) + F.linear(z, weight_z)
+
+
+def mlp_on_cat(net: nn.Sequential, z: th.Tensor, a: th.Tensor) -> th.Tensor:
+    """
+    ``net(th.cat([z, a], -1))`` for an :func:`mlp` with at least one hidden layer, the first linear layer computed
+    by :func:`linear_on_cat` (``z`` and ``a`` may broadcast against each other).
+
+    :param net: MLP built by :func:`mlp`
+    :param z: (..., z_dim)
+    :param a: (..., a_dim)
+    :return: the output of ``net``
+    """
+    if z.shape[:-1] == a.shape[:-1]:
+        return net(th.cat([z, a], dim=-1))  # through net's forward, compiled if net was compiled
+    first_block = net[0]
+    x = linear_on_cat(first_block[0], z, a)
+    for layer in first_block[1:]:
+        x = layer(x)
+    return net[1:](x)
+
+
 class EnsembleLinear(nn.Module):
     """
     ``num_members`` independent linear layers held in one weight tensor, evaluated with one batched matmul.
@@ -84,20 +246,29 @@ class EnsembleLinear(nn.Module):
         bound = 1 / math.sqrt(in_dim)
         nn.init.uniform_(self.weight, -bound, bound)
 
-    def forward(self, x: th.Tensor, members: th.Tensor | None = None, detach: bool = False) -> th.Tensor:
+    def forward(
+        self, x: th.Tensor | tuple[th.Tensor, th.Tensor], members: th.Tensor | None = None, detach: bool = False
+    ) -> th.Tensor:
         """
-        :param x: (num_members or len(members), N, in_dim), or (N, in_dim) shared by all members
+        :param x: (num_members or len(members), N, in_dim), or (N, in_dim) shared by all members; or a pair
+            ``(z, a)`` of (N, z_dim) and (N, a_dim) standing for ``cat([z, a], -1)``, each multiplied by its rows of the
+            weight (when ``z`` needs no gradient, the large ``z`` product then stays out of the backward pass)
         :param members: indices of the members to evaluate (None: all)
         :param detach: use the parameters without gradient (inputs keep theirs)
         :return: (members, N, out_dim)
         """
         weight, bias = self.weight, self.bias
         if members is not None:
-            weight, bias = weight[members], bias[members]
+            weight, bias = weight.index_select(0, members), bias.index_select(0, members)
         if detach:
             weight, bias = weight.detach(), bias.detach()
+        if isinstance(x, tuple):
+            z, a = x
+            weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
+            count = weight.shape[0]
+            return th.bmm(z.expand(count, *z.shape), weight_z) + th.baddbmm(bias, a.expand(count, *a.shape), weight_a)
         if x.dim() == 2:
-            return th.matmul(x, weight) + bias
+            x = x.expand(weight.shape[0], *x.shape)  # a stride-0 view: one batched matmul, no copy
         return th.baddbmm(bias, x, weight)
 
     def extra_repr(self) -> str:
@@ -121,10 +292,13 @@ class EnsembleLayerNorm(nn.Module):
     def forward(self, x: th.Tensor, members: th.Tensor | None = None, detach: bool = False) -> th.Tensor:
         weight, bias = self.weight, self.bias
         if members is not None:
-            weight, bias = weight[members], bias[members]
+            weight, bias = weight.index_select(0, members), bias.index_select(0, members)
         if detach:
             weight, bias = weight.detach(), bias.detach()
-        return F.layer_norm(x, x.shape[-1:]) * weight + bias
+        # One F.layer_norm per member, with its affine inside the kernel (and inside its backward), is 2-3x faster than
+        # normalising the whole stack and then applying the per-member affine as a broadcast product.
+        members_out = zip(x.unbind(0), weight.unbind(0), bias.unbind(0), strict=True)
+        return th.stack([F.layer_norm(xm, xm.shape[-1:], wm[0], bm[0]) for xm, wm, bm in members_out])
 
 
 class QEnsemble(nn.Module):
@@ -148,16 +322,18 @@ class QEnsemble(nn.Module):
         self.hidden_norms = nn.ModuleList(EnsembleLayerNorm(num_q, dim) for dim in hidden_dims)
         self.output_linear = EnsembleLinear(num_q, dims[-1], num_bins)
 
-    def forward(self, x: th.Tensor, members: th.Tensor | None = None, detach: bool = False) -> th.Tensor:
+    def forward(
+        self, x: th.Tensor | tuple[th.Tensor, th.Tensor], members: th.Tensor | None = None, detach: bool = False
+    ) -> th.Tensor:
         """
-        :param x: inputs (N, in_dim)
+        :param x: inputs (N, in_dim), or a pair ``(z, a)`` standing for ``cat([z, a], -1)`` (see :class:`EnsembleLinear`)
         :param members: indices of the heads to evaluate (None: all)
         :param detach: evaluate with the parameters detached (gradients only flow to ``x``)
         :return: logits (heads, N, num_bins)
         """
         for i, (linear, norm) in enumerate(zip(self.hidden_linears, self.hidden_norms, strict=True)):
             x = linear(x, members, detach)
-            if i == 0 and self.dropout > 0:
-                x = F.dropout(x, self.dropout, self.training)
-            x = F.mish(norm(x, members, detach))
+            if i == 0:
+                x = dropout(x, self.dropout, self.training)
+            x = mish(norm(x, members, detach))
         return self.output_linear(x, members, detach)

@@ -61,22 +61,22 @@ class Plan(NamedTuple):
     std: th.Tensor  # final std of the first action, (n_envs, action_dim)
 
 
-def estimate_value(
-    model: WorldModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, generator: th.Generator | None = None
-) -> th.Tensor:
+def rollout_return(
+    model: WorldModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
-    Value of action sequences: ``sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H))``, stopped after a
-    predicted termination when episodic.
+    Discounted reward of action sequences ``sum_t gamma^t R(z_t, a_t)`` (stopped after a predicted termination when
+    episodic), with what the terminal value needs.
 
     :param model: world model
-    :param z: start latents (N, latent_dim)
-    :param actions: action sequences (H, N, action_dim)
+    :param z: start latents (..., latent_dim); the leading dimensions broadcast against those of ``actions[t]``
+        (e.g. (n_envs, 1, latent_dim) for actions (H, n_envs, k, action_dim): the first step shares each env's latent)
+    :param actions: action sequences (H, ..., action_dim)
     :param config: planner settings (discount, episodic)
-    :param generator: random generator (policy sample, Q heads)
-    :return: values (N, 1)
+    :return: the discounted return (..., 1), the "not terminated" mask (..., 1) and the final latents (..., latent_dim)
     """
-    value = th.zeros(z.shape[0], 1, device=z.device, dtype=z.dtype)
-    alive = th.ones_like(value)
+    value = th.zeros((), device=z.device, dtype=z.dtype)
+    alive = th.ones((), device=z.device, dtype=z.dtype)
     discount = 1.0
     for action in actions.unbind(0):
         reward = two_hot_inv(model.reward(z, action), model.bins)
@@ -86,8 +86,30 @@ def estimate_value(
         if config.episodic:
             # A termination logit above 0 means p(termination) > 0.5.
             alive = alive * (model.termination(z) <= 0).to(z.dtype)
-    terminal_action = model.pi(z, generator).action
-    return value + discount * alive * model.Q(z, terminal_action, "avg", generator=generator)
+    return value, alive.expand_as(value), z.expand(*value.shape[:-1], z.shape[-1])
+
+
+def terminal_value(model: WorldModel, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+    """``Q_avg(z, pi(z))`` of the final latents (..., latent_dim), 2 random heads; returns (..., 1)."""
+    return model.Q(z, model.pi(z, generator).action, "avg", generator=generator)
+
+
+def estimate_value(
+    model: WorldModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, generator: th.Generator | None = None
+) -> th.Tensor:
+    """
+    Value of action sequences: ``sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H))``, stopped after a
+    predicted termination when episodic.
+
+    :param model: world model
+    :param z: start latents (N, latent_dim), or any shape broadcasting against the leading dimensions of ``actions[t]``
+    :param actions: action sequences (H, N, action_dim)
+    :param config: planner settings (discount, episodic)
+    :param generator: random generator (policy sample, Q heads)
+    :return: values (N, 1)
+    """
+    value, alive, z = rollout_return(model, z, actions, config)
+    return value + config.discount ** actions.shape[0] * alive * terminal_value(model, z, generator)
 
 
 @th.no_grad()
@@ -104,6 +126,11 @@ def plan(
     model, refit mean/std to the elites weighted by ``exp(temperature * (v - v_max))``; then execute the first action
     of one elite drawn by its weight.
 
+    Same computation as the official loop, with work that does not change left out of it: the policy-prior sequences
+    are the same in every iteration, so their rewards and final latents are computed once (only their terminal value,
+    which samples the policy and the Q heads, is redrawn); and the first step of every sequence starts from its env's
+    latent, which the dynamics and reward heads multiply once per env (:func:`~sb3_tdmpc.common.layers.linear_on_cat`).
+
     :param model: world model
     :param z: latent state of each environment (n_envs, latent_dim)
     :param warm_start_mean: initial mean of each environment (n_envs, horizon, action_dim), zeros at episode start
@@ -114,6 +141,8 @@ def plan(
     """
     n_envs, action_dim = z.shape[0], model.action_dim
     horizon, num_samples, num_pi = config.horizon, config.num_samples, config.num_pi_trajs
+    final_discount = config.discount**horizon
+    z_env = z.unsqueeze(1)  # (n_envs, 1, latent): shared by all sequences of an env
 
     def randn(*shape: int) -> th.Tensor:
         return th.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
@@ -127,14 +156,19 @@ def plan(
             actions[t, :, :num_pi] = pi_action.view(n_envs, num_pi, action_dim)
             if t < horizon - 1:
                 z_pi = model.next(z_pi, pi_action)
+        pi_return, pi_alive, pi_final_z = rollout_return(model, z_env, actions[:, :, :num_pi], config)
 
-    z_samples = z.repeat_interleave(num_samples, dim=0)
     mean = warm_start_mean.transpose(0, 1).to(z.dtype)  # (H, n_envs, A)
     std = th.full_like(mean, config.max_std)
     for _ in range(config.iterations):
         noise = randn(horizon, n_envs, num_samples - num_pi, action_dim)
-        actions[:, :, num_pi:] = (mean.unsqueeze(2) + std.unsqueeze(2) * noise).clamp(-1, 1)
-        value = estimate_value(model, z_samples, actions.view(horizon, -1, action_dim), config, generator)
+        sampled = actions[:, :, num_pi:]
+        th.addcmul(mean.unsqueeze(2), std.unsqueeze(2), noise, out=sampled).clamp_(-1, 1)
+        value, alive, final_z = rollout_return(model, z_env, sampled, config)
+        if num_pi > 0:
+            value, alive = th.cat([pi_return, value], dim=1), th.cat([pi_alive, alive], dim=1)
+            final_z = th.cat([pi_final_z, final_z], dim=1)
+        value = value + final_discount * alive * terminal_value(model, final_z, generator)
         value = value.view(n_envs, num_samples).nan_to_num(0.0)
         elite_value, elite_index = value.topk(config.num_elites, dim=1)
         elite_actions = actions.gather(2, elite_index[None, :, :, None].expand(horizon, -1, -1, action_dim))

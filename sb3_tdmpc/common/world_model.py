@@ -2,13 +2,13 @@
 
 import copy
 import math
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import torch as th
 from torch import nn
 
 from sb3_tdmpc.common.distributional import two_hot_inv
-from sb3_tdmpc.common.layers import EnsembleLinear, QEnsemble, SimNorm, mlp
+from sb3_tdmpc.common.layers import EnsembleLinear, QEnsemble, SimNorm, mlp, mlp_on_cat
 
 QReturnType = Literal["min", "avg", "all"]
 
@@ -101,6 +101,20 @@ class WorldModel(nn.Module):
         nn.init.zeros_(self.reward_head[-1].weight)
         nn.init.zeros_(self.q_ensemble.output_linear.weight)
 
+    def compile(self, *args: Any, **kwargs: Any) -> None:
+        """
+        ``torch.compile`` each network in place (``nn.Module.compile``: the state-dict keys do not change): encoder,
+        dynamics, reward, termination, policy prior, Q-ensemble and target Q-ensemble. Inside compiled code the plain
+        Mish, softmax and dropout are used, which the compiler fuses with the LayerNorms into a few loops. The first
+        step of planning (one latent shared by many action sequences, :func:`~sb3_tdmpc.common.layers.mlp_on_cat`),
+        the sampling of the policy and of the Q heads, and the planner's loop stay eager. Arguments are passed to
+        ``torch.compile``.
+        """
+        networks = (self.encoder, self.dynamics, self.reward_head, self.termination_head, self.policy_prior)
+        for network in (*networks, self.q_ensemble, self.target_q):
+            if network is not None:
+                network.compile(*args, **kwargs)
+
     def train(self, mode: bool = True) -> "WorldModel":
         super().train(mode)
         # The target Q-ensemble never uses dropout.
@@ -115,12 +129,15 @@ class WorldModel(nn.Module):
         return self.encoder(obs)
 
     def next(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Latent dynamics ``d(z, a)``."""
-        return self.dynamics(th.cat([z, action], dim=-1))
+        """
+        Latent dynamics ``d(z, a)``. The leading dimensions of ``z`` and ``action`` broadcast against each other: a
+        latent (n, 1, latent_dim) shared by actions (n, k, action_dim) goes through the first layer once.
+        """
+        return mlp_on_cat(self.dynamics, z, action)
 
     def reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Reward logits ``R(z, a)``, shape (..., num_bins)."""
-        return self.reward_head(th.cat([z, action], dim=-1))
+        """Reward logits ``R(z, a)``, shape (..., num_bins); ``z`` and ``action`` broadcast as in :meth:`next`."""
+        return mlp_on_cat(self.reward_head, z, action)
 
     def termination(self, z: th.Tensor) -> th.Tensor:
         """Termination logit of a (predicted) latent state, shape (..., 1)."""
@@ -171,14 +188,18 @@ class WorldModel(nn.Module):
         :param generator: random generator choosing the 2 heads (None: global RNG)
         :return: (..., 1) for min/avg, (num_q, ..., num_bins) logits for all
         """
-        x = th.cat([z, action], dim=-1)
-        leading_shape = x.shape[:-1]
-        x = x.reshape(-1, x.shape[-1])
+        leading_shape = z.shape[:-1]
+        x: th.Tensor | tuple[th.Tensor, th.Tensor]
+        if action.requires_grad and not z.requires_grad and th.is_grad_enabled():
+            # Policy update: only the action part of the first layer needs a backward pass.
+            x = (z.reshape(-1, z.shape[-1]), action.reshape(-1, action.shape[-1]))
+        else:
+            x = th.cat([z, action], dim=-1).reshape(-1, z.shape[-1] + action.shape[-1])
         heads = self.target_q if target else self.q_ensemble
         if return_type == "all":
             return heads(x, detach=detach).view(self.num_q, *leading_shape, self.num_bins)
-        device = generator.device if generator is not None else x.device
-        members = th.randperm(self.num_q, generator=generator, device=device)[:2].to(x.device)
+        device = generator.device if generator is not None else z.device
+        members = th.randperm(self.num_q, generator=generator, device=device)[:2].to(z.device)
         values = two_hot_inv(heads(x, members, detach), self.bins).view(2, *leading_shape, 1)
         if return_type == "min":
             return values.min(dim=0).values

@@ -61,6 +61,10 @@ class TDMPC2(OffPolicyAlgorithm):
     :param policy_constraint: TD-M(PC)^2: add ``-beta * log N(pi_sample; planner mean, planner std)`` to the policy loss
     :param prior_coef: TD-M(PC)^2 coefficient; ``beta = prior_coef * action_dim / 61``
     :param constraint_q_scale_threshold: the constraint is active once the Q scale exceeds this value
+    :param compile: ``torch.compile`` the world model's networks (:meth:`WorldModel.compile`, default inductor mode,
+        no CUDA graphs): fuses each ``Linear -> LayerNorm -> Mish`` chain (and its backward) into few kernels, which
+        mostly helps on GPUs. Compiling takes a minute or two at the first plans and updates; on CPU the eager path is
+        usually as fast or faster
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
     :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space)
     :param replay_buffer_kwargs: extra arguments of the replay buffer
@@ -115,6 +119,7 @@ class TDMPC2(OffPolicyAlgorithm):
         policy_constraint: bool = False,
         prior_coef: float = 1.0,
         constraint_q_scale_threshold: float = 2.0,
+        compile: bool = False,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -174,6 +179,7 @@ class TDMPC2(OffPolicyAlgorithm):
         self.policy_constraint = policy_constraint
         self.prior_coef = prior_coef
         self.constraint_q_scale_threshold = constraint_q_scale_threshold
+        self.compile = compile
         # Burst of `learning_starts` updates at the end of the seed phase (done once per model).
         self.seed_updates_done = False
         self._warm_start_mean: np.ndarray | None = None
@@ -258,6 +264,8 @@ class TDMPC2(OffPolicyAlgorithm):
             self.policy_kwargs[name] = getattr(self, name)
         super()._setup_model()
         self.policy.planner_config = planner_config
+        if self.compile:
+            self.policy.world_model.compile()
 
     def _setup_learn(
         self,
@@ -422,11 +430,10 @@ class TDMPC2(OffPolicyAlgorithm):
             losses["termination_loss"] = F.binary_cross_entropy_with_logits(model.termination(zs[1:]), terminations)
             total_loss = total_loss + self.termination_coef * losses["termination_loss"]
         losses["total_loss"] = total_loss
-        self._raise_if_not_finite(losses)
         self.policy.optimizer.zero_grad(set_to_none=True)
         total_loss.backward()
         grad_norm = th.nn.utils.clip_grad_norm_(model.world_model_parameters(), self.grad_clip_norm)
-        self._raise_if_not_finite({"grad_norm": grad_norm})
+        self._raise_if_not_finite({**losses, "grad_norm": grad_norm})  # one host sync, before the parameters change
         self.policy.optimizer.step()
 
         policy_metrics = self._update_policy_prior(zs.detach(), batch, rho_weights)
@@ -457,11 +464,10 @@ class TDMPC2(OffPolicyAlgorithm):
             metrics["policy_constraint_loss"] = constraint_loss.detach()
             metrics["policy_constraint_active"] = active.detach()
         metrics["pi_loss"] = pi_loss.detach()
-        self._raise_if_not_finite({"pi_loss": pi_loss})
         self.policy.pi_optimizer.zero_grad(set_to_none=True)
         pi_loss.backward()
         pi_grad_norm = th.nn.utils.clip_grad_norm_(model.policy_prior.parameters(), self.grad_clip_norm)
-        self._raise_if_not_finite({"pi_grad_norm": pi_grad_norm})
+        self._raise_if_not_finite({"pi_loss": pi_loss, "pi_grad_norm": pi_grad_norm})
         self.policy.pi_optimizer.step()
         metrics["pi_grad_norm"] = pi_grad_norm.detach()
         return metrics

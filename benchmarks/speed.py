@@ -1,0 +1,261 @@
+"""
+Speed benchmark of TDMPC2 against its FLOP floor, on HalfCheetah-v5 shapes (observation 17, action 6).
+
+For each model size (default 1 and 5, default planning and batch settings) and each device (CPU, and CUDA when
+present) it measures, in one run:
+
+* the median wall time of ``predict`` (1 env and 8 envs), of one gradient update (``train(1)``: replay sampling
+  included) and the env steps per second of ``learn`` after the seed phase (plan + env step + update per step);
+* the matmul FLOPs of each (multiply-adds x 2, counted by ``torch.utils.flop_counter.FlopCounterMode`` on the same
+  calls), and the FLOPs the official TD-MPC2 implementation spends on the same work (analytic count: it evaluates
+  all Q heads in planning, in the TD target and in the policy loss, and re-rolls every sequence each iteration);
+* this machine's fp32 matmul throughput (median of large square GEMMs, before and after the model timings; the
+  higher one is used, so that the floors are never flattered by a slow moment).
+
+The table gives ``ratio = time / (FLOPs / throughput)``, the time over the floor of the FLOPs, for our FLOPs and
+for the official FLOPs. Results also go to JSON (default ``benchmarks/results/speed_<device>.json``).
+
+    python benchmarks/speed.py                      # sizes 1 and 5, cpu (+ cuda)
+    python benchmarks/speed.py --sizes 5 --devices cpu --repeats 9 --learn-steps 30
+"""
+
+import argparse
+import itertools
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from torch.utils.flop_counter import FlopCounterMode
+
+from sb3_tdmpc import TDMPC2
+
+OBS_DIM, ACTION_DIM = 17, 6
+
+
+class HalfCheetahShapes(gym.Env):
+    """Stand-in with HalfCheetah-v5's spaces and episode length, used when MuJoCo is not installed."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
+    action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        return self.np_random.normal(size=OBS_DIM), {}
+
+    def step(self, action):
+        return self.np_random.normal(size=OBS_DIM), float(np.sum(action)), False, False, {}
+
+
+def make_env() -> tuple[gym.Env, str]:
+    try:
+        return gym.make("HalfCheetah-v5"), "HalfCheetah-v5"
+    except Exception:  # MuJoCo missing
+        return gym.wrappers.TimeLimit(HalfCheetahShapes(), 1000), "HalfCheetah-v5 shapes (stand-in env, no MuJoCo)"
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def synchronize(device: th.device) -> None:
+    if device.type == "cuda":
+        th.cuda.synchronize(device)
+
+
+def median_time(fn: Callable[[], Any], device: th.device, repeats: int, warmup: int = 2) -> tuple[float, list[float]]:
+    """Median wall time of ``fn`` in seconds (and all samples)."""
+    for _ in range(warmup):
+        fn()
+    synchronize(device)
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples), samples
+
+
+def matmul_throughput(device: th.device, repeats: int = 5) -> float:
+    """fp32 matmul throughput in FLOP/s: median time of a large square GEMM."""
+    n = 2048 if device.type == "cpu" else 8192
+    a, b = th.randn(n, n, device=device), th.randn(n, n, device=device)
+    seconds, _ = median_time(lambda: th.mm(a, b), device, repeats, warmup=2)
+    return 2 * n**3 / seconds
+
+
+def count_flops(fn: Callable[[], Any]) -> int:
+    """Matmul FLOPs (2 x multiply-adds, forward and backward) of one call of ``fn``."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def _mlp_macs(dims: list[int]) -> int:
+    return sum(a * b for a, b in itertools.pairwise(dims))
+
+
+def official_flops(model: TDMPC2, n_envs: int) -> dict[str, int]:
+    """
+    FLOPs of the official TD-MPC2 implementation (github.com/nicklashansen/tdmpc2) for the same architecture, counted
+    from its algorithm: planning evaluates reward + dynamics at every step of every sequence in every iteration, then
+    pi and *all* Q heads at the last latent (``Q(..., "avg")`` computes every head before picking 2); the update
+    encodes the H next observations, evaluates pi and all target heads for the TD target, rolls out the dynamics,
+    the reward and all Q heads with gradients (backward = 2x forward), and the policy loss evaluates pi and all Q heads
+    on the H + 1 latents (backward through Q to the actions only).
+    """
+    policy, wm = model.policy, model.policy.world_model
+    latent, mlp_dim, bins, num_q, a = wm.latent_dim, policy.mlp_dim, wm.num_bins, wm.num_q, wm.action_dim
+    enc_dims = [OBS_DIM] + [policy.enc_dim] * max(policy.num_enc_layers - 1, 1) + [latent]
+    enc = _mlp_macs(enc_dims)
+    dyn = _mlp_macs([latent + a, mlp_dim, mlp_dim, latent])
+    rew = q_head = _mlp_macs([latent + a, mlp_dim, mlp_dim, bins])
+    pi = _mlp_macs([latent, mlp_dim, mlp_dim, 2 * a])
+    term = _mlp_macs([latent, mlp_dim, mlp_dim, 1]) if wm.episodic else 0
+    h, samples, num_pi, iterations = model.horizon, model.num_samples, model.num_pi_trajs, model.iterations
+    per_sequence = h * (rew + dyn + term) + pi + num_q * q_head
+    plan = enc + iterations * samples * per_sequence + num_pi * (h * pi + (h - 1) * dyn)
+    b = model.batch_size
+    no_grad = h * b * (enc + pi + num_q * q_head)
+    with_grad = b * enc + h * b * (dyn + rew + num_q * q_head + term)
+    policy_forward = (h + 1) * b * (pi + num_q * q_head)
+    policy_backward = (h + 1) * b * (2 * pi + num_q * q_head)
+    update = no_grad + 3 * with_grad + policy_forward + policy_backward
+    return {"plan": 2 * n_envs * plan, "update": 2 * update}
+
+
+def benchmark_size(size: int, device: th.device, repeats: int, learn_steps: int) -> dict[str, Any]:
+    env, env_name = make_env()
+    model = TDMPC2("MlpPolicy", env, policy_kwargs=dict(model_size=size), learning_starts=1000, device=device, seed=0)
+    # Seed phase (random actions, no update), then skip the one-off burst of `learning_starts` pretraining updates.
+    model.learn(model.learning_starts, log_interval=None)
+    model.seed_updates_done = True
+    rng = np.random.default_rng(0)
+    parameters = sum(p.numel() for p in model.policy.parameters())
+    results: dict[str, Any] = {"env": env_name, "model_size": size, "parameters": parameters}
+
+    for n_envs in (1, 8):
+        obs = rng.normal(size=(n_envs, OBS_DIM)).astype(np.float32)
+        state = [None]
+
+        def predict(obs=obs, state=state) -> None:
+            _, state[0] = model.predict(obs, state[0])
+
+        seconds, samples = median_time(predict, device, repeats)
+        results[f"predict_{n_envs}"] = {
+            "median_ms": 1e3 * seconds,
+            "samples_ms": [1e3 * s for s in samples],
+            "flops": count_flops(predict),
+            "official_flops": official_flops(model, n_envs)["plan"],
+        }
+
+    def update() -> None:
+        model.train(gradient_steps=1, batch_size=model.batch_size)
+
+    seconds, samples = median_time(update, device, repeats)
+    results["update"] = {
+        "median_ms": 1e3 * seconds,
+        "samples_ms": [1e3 * s for s in samples],
+        "flops": count_flops(update),
+        "official_flops": official_flops(model, 1)["update"],
+    }
+
+    model.learn(3, reset_num_timesteps=False, log_interval=None)  # warm-up
+    synchronize(device)
+    start = time.perf_counter()
+    model.learn(learn_steps, reset_num_timesteps=False, log_interval=None)
+    synchronize(device)
+    seconds_per_step = (time.perf_counter() - start) / learn_steps
+    official = official_flops(model, 1)
+    results["learn_step"] = {
+        "steps_per_s": 1 / seconds_per_step,
+        "median_ms": 1e3 * seconds_per_step,  # mean over the steps, in the column of the other timings
+        "flops": count_flops(lambda: model.learn(1, reset_num_timesteps=False, log_interval=None)),
+        "official_flops": official["plan"] + official["update"],
+    }
+    env.close()
+    return results
+
+
+def print_table(report: dict[str, Any]) -> None:
+    throughput = report["matmul_gflops"]
+    print(
+        f"\ndevice {report['device']} ({report['threads']} threads), fp32 matmul throughput {throughput:.0f} GFLOP/s "
+        f"({report['throughput_note']}), load average {report['load_before']} -> {report['load_after']}"
+    )
+    columns = f"{'time ms':>9} {'GFLOP':>7} {'official GFLOP':>14} {'ratio':>6} {'ratio vs official':>17}"
+    header = f"{'size':>4} {'what':<14} {columns}"
+    print(header)
+    print("-" * len(header))
+    for size, rows in report["sizes"].items():
+        for name in ("predict_1", "predict_8", "update", "learn_step"):
+            row = rows[name]
+            gflop, official_gflop = row["flops"] / 1e9, row["official_flops"] / 1e9
+            ratio = row["median_ms"] / 1e3 / (gflop / throughput)
+            official_ratio = row["median_ms"] / 1e3 / (official_gflop / throughput)
+            label = {"predict_1": "predict 1 env", "predict_8": "predict 8 envs", "update": "update"}.get(name, "learn step")
+            extra = f"  ({row['steps_per_s']:.2f} env steps/s)" if name == "learn_step" else ""
+            print(
+                f"{size:>4} {label:<14} {row['median_ms']:>9.1f} {gflop:>7.1f} {official_gflop:>14.1f} {ratio:>6.2f} "
+                f"{official_ratio:>17.2f}{extra}"
+            )
+    print(
+        "ratio = time / (FLOPs / throughput); FLOPs = matmul multiply-adds x 2 (ours: FlopCounterMode on the same "
+        "calls; official: analytic count of the official algorithm on the same architecture)."
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 5])
+    parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda when available")
+    parser.add_argument("--repeats", type=int, default=7, help="timed calls per measurement (median)")
+    parser.add_argument("--learn-steps", type=int, default=20, help="timed env steps of learn after the seed phase")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's default)")
+    parser.add_argument("--output", default="benchmarks/results/speed_{device}.json", help="JSON path, {device} replaced")
+    args = parser.parse_args()
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    devices = args.devices or ["cpu"] + (["cuda"] if th.cuda.is_available() else [])
+    for device_name in devices:
+        device = th.device(device_name)
+        load_before = [round(x, 2) for x in os.getloadavg()]
+        before = matmul_throughput(device)
+        sizes = {size: benchmark_size(size, device, args.repeats, args.learn_steps) for size in args.sizes}
+        after = matmul_throughput(device)
+        name = th.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({cpu_name()})"
+        report = {
+            "device": name,
+            "threads": th.get_num_threads(),
+            "torch": th.__version__,
+            "matmul_gflops": max(before, after) / 1e9,
+            "matmul_gflops_before_after": [before / 1e9, after / 1e9],
+            "throughput_note": f"max of before/after: {before / 1e9:.0f}/{after / 1e9:.0f}",
+            "load_before": load_before,
+            "load_after": [round(x, 2) for x in os.getloadavg()],
+            "sizes": sizes,
+        }
+        print_table(report)
+        path = Path(args.output.format(device=device.type))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=2))
+        print(f"written to {path}")
+
+
+if __name__ == "__main__":
+    main()
