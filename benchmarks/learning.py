@@ -66,7 +66,8 @@ def main() -> None:
     png_path, table_path = compare.write_report(compare_args, runs, env_name, report_dir)
 
     curves = {algo: compare.load_curves(algo, run_dirs, "reward") for algo, run_dirs in runs.items()}
-    print(f"\n{args.env}: mean ± std over {args.seeds} seeds of the eval return", end=" ")
+    runs_per_algo = ", ".join(f"{algo}: {len(c.scores)} runs" for algo, c in curves.items())
+    print(f"\n{args.env}: mean ± std over seeds ({runs_per_algo}) of the eval return", end=" ")
     print(f"({args.eval_episodes} episodes, deterministic)")
     print("| step | " + " | ".join(curves) + " |")
     print("|---" * (len(curves) + 1) + "|")
@@ -77,7 +78,9 @@ def main() -> None:
     run_times = {algo: [training_time_s(path) for path in paths] for algo, paths in runs.items()}
     for algo, times in run_times.items():
         print(f"{algo}: {np.mean(times) / 60:.1f} min of training per run (monitor.csv)")
-    print(f"total wall time {wall_time_s / 60:.1f} min ({args.jobs} parallel runs); curves {png_path}, table {table_path}")
+    if not args.plot_only:
+        print(f"total wall time {wall_time_s / 60:.1f} min ({args.jobs} parallel runs)")
+    print(f"curves {png_path}, table {table_path}")
 
     output = args.output or RESULTS_DIR / f"learning_{env_name}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
