@@ -224,6 +224,40 @@ class _SequenceWindowMixin:
             planner_std = _checked_array(planner_std, action_shape, "planner_std", reshape=True)
         return action, reward, done, planner_mean, planner_std
 
+    def add(  # type: ignore[no-untyped-def]
+        self,
+        obs,
+        next_obs,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        planner_mean: np.ndarray | th.Tensor | None = None,
+        planner_std: np.ndarray | th.Tensor | None = None,
+    ) -> None:
+        """
+        Add one transition per env. Everything is validated before anything is written.
+
+        :param obs: Observations, shape ``(n_envs, *obs_shape)`` (a dict of them for Dict spaces)
+        :param next_obs: Next observations (the true final observation at episode ends)
+        :param action: Actions as they should be stored, shape ``(n_envs, action_dim)``
+        :param reward: Rewards, shape ``(n_envs,)``
+        :param done: Episode ends (terminations and timeouts), shape ``(n_envs,)``
+        :param infos: One info dict per env (``"TimeLimit.truncated"`` marks timeouts)
+        :param planner_mean: Planner's action mean at the first planning step, shape ``(n_envs, action_dim)``;
+            None stores the action itself
+        :param planner_std: Planner's action std at the first planning step, shape ``(n_envs, action_dim)``;
+            None stores ``random_action_std``
+        """
+        obs = self._checked_obs(obs, "obs")  # type: ignore[attr-defined]
+        next_obs = self._checked_obs(next_obs, "next_obs")  # type: ignore[attr-defined]
+        action, reward, done, planner_mean, planner_std = self._check_transition(
+            action, reward, done, infos, planner_mean, planner_std
+        )
+        row, was_full = self.pos, self.full
+        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
+        self._record_transition(row, was_full, planner_mean, planner_std)
+
     def _record_transition(self, row: int, was_full: bool, planner_mean: np.ndarray, planner_std: np.ndarray) -> None:
         """
         Update the sequence bookkeeping after SB3's ``add()`` wrote row ``row``.
@@ -439,41 +473,10 @@ class SequenceReplayBuffer(_SequenceWindowMixin, ReplayBuffer):
         )
         self._init_sequence_storage(horizon, random_action_std)
 
-    def add(  # type: ignore[override]
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-        planner_mean: np.ndarray | th.Tensor | None = None,
-        planner_std: np.ndarray | th.Tensor | None = None,
-    ) -> None:
-        """
-        Add one transition per env. Everything is validated before anything is written.
-
-        :param obs: Observations, shape ``(n_envs, *obs_shape)``
-        :param next_obs: Next observations (the true final observation at episode ends)
-        :param action: Actions as they should be stored, shape ``(n_envs, action_dim)``
-        :param reward: Rewards, shape ``(n_envs,)``
-        :param done: Episode ends (terminations and timeouts), shape ``(n_envs,)``
-        :param infos: One info dict per env (``"TimeLimit.truncated"`` marks timeouts)
-        :param planner_mean: Planner's action mean at the first planning step, shape ``(n_envs, action_dim)``;
-            None stores the action itself
-        :param planner_std: Planner's action std at the first planning step, shape ``(n_envs, action_dim)``;
-            None stores ``random_action_std``
-        """
-        obs_shape = (self.n_envs, *self.obs_shape)
+    def _checked_obs(self, obs: np.ndarray, name: str) -> np.ndarray:
+        """Validate one observation batch of ``add()`` (shape ``(n_envs, *obs_shape)``, finite values)."""
         discrete = isinstance(self.observation_space, spaces.Discrete)
-        obs = _checked_array(obs, obs_shape, "obs", reshape=discrete)
-        next_obs = _checked_array(next_obs, obs_shape, "next_obs", reshape=discrete)
-        action, reward, done, planner_mean, planner_std = self._check_transition(
-            action, reward, done, infos, planner_mean, planner_std
-        )
-        row, was_full = self.pos, self.full
-        super().add(obs, next_obs, action, reward, done, infos)
-        self._record_transition(row, was_full, planner_mean, planner_std)
+        return _checked_array(obs, (self.n_envs, *self.obs_shape), name, reshape=discrete)
 
     def _get_samples(  # type: ignore[override]
         self,
@@ -559,40 +562,6 @@ class DictSequenceReplayBuffer(_SequenceWindowMixin, DictReplayBuffer):
             )
             for key, shape in self.obs_shape.items()
         }
-
-    def add(  # type: ignore[override]
-        self,
-        obs: dict[str, np.ndarray],
-        next_obs: dict[str, np.ndarray],
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-        planner_mean: np.ndarray | th.Tensor | None = None,
-        planner_std: np.ndarray | th.Tensor | None = None,
-    ) -> None:
-        """
-        Add one transition per env. Everything is validated before anything is written.
-
-        :param obs: Observations, ``obs[key]`` of shape ``(n_envs, *obs_shape[key])``
-        :param next_obs: Next observations (the true final observation at episode ends)
-        :param action: Actions as they should be stored, shape ``(n_envs, action_dim)``
-        :param reward: Rewards, shape ``(n_envs,)``
-        :param done: Episode ends (terminations and timeouts), shape ``(n_envs,)``
-        :param infos: One info dict per env (``"TimeLimit.truncated"`` marks timeouts)
-        :param planner_mean: Planner's action mean at the first planning step, shape ``(n_envs, action_dim)``;
-            None stores the action itself
-        :param planner_std: Planner's action std at the first planning step, shape ``(n_envs, action_dim)``;
-            None stores ``random_action_std``
-        """
-        obs = self._checked_obs(obs, "obs")
-        next_obs = self._checked_obs(next_obs, "next_obs")
-        action, reward, done, planner_mean, planner_std = self._check_transition(
-            action, reward, done, infos, planner_mean, planner_std
-        )
-        row, was_full = self.pos, self.full
-        super().add(obs, next_obs, action, reward, done, infos)
-        self._record_transition(row, was_full, planner_mean, planner_std)
 
     def _get_samples(  # type: ignore[override]
         self,
