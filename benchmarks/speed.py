@@ -9,11 +9,13 @@ present) it measures, in one run:
 * the matmul FLOPs of each (multiply-adds x 2, counted by ``torch.utils.flop_counter.FlopCounterMode`` on the same
   calls), and the FLOPs the official TD-MPC2 implementation spends on the same work (analytic count: it evaluates
   all Q heads in planning, in the TD target and in the policy loss, and re-rolls every sequence each iteration);
-* this machine's fp32 matmul throughput (median of large square GEMMs, before and after the model timings; the
-  higher one is used, so that the floors are never flattered by a slow moment).
+* this machine's fp32 matmul throughput (best of two 2048^3 GEMMs), measured right before every timed call: on a
+  shared machine or a VM with noisy neighbours the cores' speed moves by tens of percent within a minute, so each
+  time is compared with the throughput next to it.
 
-The table gives ``ratio = time / (FLOPs / throughput)``, the time over the floor of the FLOPs, for our FLOPs and
-for the official FLOPs. Results also go to JSON (default ``benchmarks/results/speed_<device>.json``).
+The table gives ``ratio = median of time / (FLOPs / throughput)``, the time over the floor of the FLOPs, for our FLOPs
+and for the official FLOPs, with the load average and the hypervisor steal time of the run. Results also go to JSON
+(default ``benchmarks/results/speed_<device>.json``).
 
     python benchmarks/speed.py                      # sizes 1 and 5, cpu (+ cuda)
     python benchmarks/speed.py --sizes 5 --devices cpu --repeats 9 --learn-steps 30
@@ -22,6 +24,7 @@ for the official FLOPs. Results also go to JSON (default ``benchmarks/results/sp
 import argparse
 import itertools
 import json
+import math
 import os
 import platform
 import statistics
@@ -77,26 +80,65 @@ def synchronize(device: th.device) -> None:
         th.cuda.synchronize(device)
 
 
-def median_time(fn: Callable[[], Any], device: th.device, repeats: int, warmup: int = 2) -> tuple[float, list[float]]:
-    """Median wall time of ``fn`` in seconds (and all samples)."""
+class ThroughputProbe:
+    """
+    fp32 matmul throughput (FLOP/s) of this machine right now: best of two large square GEMMs. It is measured right
+    before every timed call, because on a shared machine (or a VM with noisy neighbours) the cores' speed changes by
+    tens of percent within a minute; each time is compared with the throughput measured next to it.
+    """
+
+    def __init__(self, device: th.device):
+        self.device = device
+        self.n = 2048 if device.type == "cpu" else 8192
+        self.a = th.randn(self.n, self.n, device=device)
+        self.b = th.randn(self.n, self.n, device=device)
+        self()  # warm-up
+
+    def __call__(self) -> float:
+        best = math.inf
+        for _ in range(2):
+            synchronize(self.device)
+            start = time.perf_counter()
+            th.mm(self.a, self.b)
+            synchronize(self.device)
+            best = min(best, time.perf_counter() - start)
+        return 2 * self.n**3 / best
+
+
+def measure(fn: Callable[[], Any], probe: ThroughputProbe, repeats: int, warmup: int = 2) -> list[tuple[float, float]]:
+    """``repeats`` pairs (wall time of ``fn`` in seconds, matmul throughput measured just before it)."""
     for _ in range(warmup):
         fn()
-    synchronize(device)
     samples = []
     for _ in range(repeats):
+        throughput = probe()
         start = time.perf_counter()
         fn()
-        synchronize(device)
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples), samples
+        synchronize(probe.device)
+        samples.append((time.perf_counter() - start, throughput))
+    return samples
 
 
-def matmul_throughput(device: th.device, repeats: int = 5) -> float:
-    """fp32 matmul throughput in FLOP/s: median time of a large square GEMM."""
-    n = 2048 if device.type == "cpu" else 8192
-    a, b = th.randn(n, n, device=device), th.randn(n, n, device=device)
-    seconds, _ = median_time(lambda: th.mm(a, b), device, repeats, warmup=2)
-    return 2 * n**3 / seconds
+def summarize(samples: list[tuple[float, float]], flops: int, official_flops: int) -> dict[str, Any]:
+    """Median time and throughput, and the median over the samples of ``time / (FLOPs / throughput)``."""
+    return {
+        "median_ms": 1e3 * statistics.median(t for t, _ in samples),
+        "samples_ms": [1e3 * t for t, _ in samples],
+        "throughput_gflops": statistics.median(g for _, g in samples) / 1e9,
+        "flops": flops,
+        "official_flops": official_flops,
+        "ratio": statistics.median(t * g / flops for t, g in samples),
+        "ratio_vs_official": statistics.median(t * g / official_flops for t, g in samples),
+    }
+
+
+def steal_jiffies() -> int | None:
+    """CPU time taken by the hypervisor from this VM (Linux ``/proc/stat``), None elsewhere."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def count_flops(fn: Callable[[], Any]) -> int:
@@ -139,7 +181,7 @@ def official_flops(model: TDMPC2, n_envs: int) -> dict[str, int]:
     return {"plan": 2 * n_envs * plan, "update": 2 * update}
 
 
-def benchmark_size(size: int, device: th.device, repeats: int, learn_steps: int) -> dict[str, Any]:
+def benchmark_size(size: int, device: th.device, probe: ThroughputProbe, repeats: int, learn_steps: int) -> dict[str, Any]:
     env, env_name = make_env()
     model = TDMPC2("MlpPolicy", env, policy_kwargs=dict(model_size=size), learning_starts=1000, device=device, seed=0)
     # Seed phase (random actions, no update), then skip the one-off burst of `learning_starts` pretraining updates.
@@ -148,6 +190,7 @@ def benchmark_size(size: int, device: th.device, repeats: int, learn_steps: int)
     rng = np.random.default_rng(0)
     parameters = sum(p.numel() for p in model.policy.parameters())
     results: dict[str, Any] = {"env": env_name, "model_size": size, "parameters": parameters}
+    official = official_flops(model, 1)
 
     for n_envs in (1, 8):
         obs = rng.normal(size=(n_envs, OBS_DIM)).astype(np.float32)
@@ -156,67 +199,50 @@ def benchmark_size(size: int, device: th.device, repeats: int, learn_steps: int)
         def predict(obs=obs, state=state) -> None:
             _, state[0] = model.predict(obs, state[0])
 
-        seconds, samples = median_time(predict, device, repeats)
-        results[f"predict_{n_envs}"] = {
-            "median_ms": 1e3 * seconds,
-            "samples_ms": [1e3 * s for s in samples],
-            "flops": count_flops(predict),
-            "official_flops": official_flops(model, n_envs)["plan"],
-        }
+        samples = measure(predict, probe, repeats)
+        results[f"predict_{n_envs}"] = summarize(samples, count_flops(predict), n_envs * official["plan"])
 
     def update() -> None:
         model.train(gradient_steps=1, batch_size=model.batch_size)
 
-    seconds, samples = median_time(update, device, repeats)
-    results["update"] = {
-        "median_ms": 1e3 * seconds,
-        "samples_ms": [1e3 * s for s in samples],
-        "flops": count_flops(update),
-        "official_flops": official_flops(model, 1)["update"],
-    }
+    results["update"] = summarize(measure(update, probe, repeats), count_flops(update), official["update"])
 
-    model.learn(3, reset_num_timesteps=False, log_interval=None)  # warm-up
-    synchronize(device)
-    start = time.perf_counter()
-    model.learn(learn_steps, reset_num_timesteps=False, log_interval=None)
-    synchronize(device)
-    seconds_per_step = (time.perf_counter() - start) / learn_steps
-    official = official_flops(model, 1)
-    results["learn_step"] = {
-        "steps_per_s": 1 / seconds_per_step,
-        "median_ms": 1e3 * seconds_per_step,  # mean over the steps, in the column of the other timings
-        "flops": count_flops(lambda: model.learn(1, reset_num_timesteps=False, log_interval=None)),
-        "official_flops": official["plan"] + official["update"],
-    }
+    chunk = max(1, learn_steps // repeats)
+
+    def learn_chunk() -> None:
+        model.learn(chunk, reset_num_timesteps=False, log_interval=None)
+
+    samples = [(t / chunk, g) for t, g in measure(learn_chunk, probe, max(1, learn_steps // chunk), warmup=1)]
+    step_flops = count_flops(lambda: model.learn(1, reset_num_timesteps=False, log_interval=None))
+    results["learn_step"] = summarize(samples, step_flops, official["plan"] + official["update"])
+    results["learn_step"]["steps_per_s"] = 1e3 / results["learn_step"]["median_ms"]
     env.close()
     return results
 
 
 def print_table(report: dict[str, Any]) -> None:
-    throughput = report["matmul_gflops"]
     print(
-        f"\ndevice {report['device']} ({report['threads']} threads), fp32 matmul throughput {throughput:.0f} GFLOP/s "
-        f"({report['throughput_note']}), load average {report['load_before']} -> {report['load_after']}"
+        f"\ndevice {report['device']}, {report['threads']} threads, torch {report['torch']}; load average "
+        f"{report['load_before']} -> {report['load_after']}; hypervisor steal {report['steal_percent']}% of the run"
     )
-    columns = f"{'time ms':>9} {'GFLOP':>7} {'official GFLOP':>14} {'ratio':>6} {'ratio vs official':>17}"
+    columns = f"{'time ms':>9} {'GFLOP':>7} {'official GFLOP':>14} {'GFLOP/s':>8} {'ratio':>6} {'ratio vs official':>17}"
     header = f"{'size':>4} {'what':<14} {columns}"
     print(header)
     print("-" * len(header))
+    labels = {"predict_1": "predict 1 env", "predict_8": "predict 8 envs", "update": "update", "learn_step": "learn step"}
     for size, rows in report["sizes"].items():
-        for name in ("predict_1", "predict_8", "update", "learn_step"):
+        for name, label in labels.items():
             row = rows[name]
-            gflop, official_gflop = row["flops"] / 1e9, row["official_flops"] / 1e9
-            ratio = row["median_ms"] / 1e3 / (gflop / throughput)
-            official_ratio = row["median_ms"] / 1e3 / (official_gflop / throughput)
-            label = {"predict_1": "predict 1 env", "predict_8": "predict 8 envs", "update": "update"}.get(name, "learn step")
             extra = f"  ({row['steps_per_s']:.2f} env steps/s)" if name == "learn_step" else ""
+            gflop, official_gflop = row["flops"] / 1e9, row["official_flops"] / 1e9
             print(
-                f"{size:>4} {label:<14} {row['median_ms']:>9.1f} {gflop:>7.1f} {official_gflop:>14.1f} {ratio:>6.2f} "
-                f"{official_ratio:>17.2f}{extra}"
+                f"{size:>4} {label:<14} {row['median_ms']:>9.1f} {gflop:>7.1f} {official_gflop:>14.1f} "
+                f"{row['throughput_gflops']:>8.0f} {row['ratio']:>6.2f} {row['ratio_vs_official']:>17.2f}{extra}"
             )
     print(
-        "ratio = time / (FLOPs / throughput); FLOPs = matmul multiply-adds x 2 (ours: FlopCounterMode on the same "
-        "calls; official: analytic count of the official algorithm on the same architecture)."
+        "time: median wall time (learn step: per env step, plan + env + update); FLOPs: matmul multiply-adds x 2 (ours:\n"
+        "FlopCounterMode on the same calls; official: analytic count of the official algorithm, same architecture);\n"
+        "GFLOP/s: fp32 GEMM throughput measured next to each timed call; ratio = median of time / (FLOPs / GFLOP/s)."
     )
 
 
@@ -234,20 +260,21 @@ def main() -> None:
     devices = args.devices or ["cpu"] + (["cuda"] if th.cuda.is_available() else [])
     for device_name in devices:
         device = th.device(device_name)
-        load_before = [round(x, 2) for x in os.getloadavg()]
-        before = matmul_throughput(device)
-        sizes = {size: benchmark_size(size, device, args.repeats, args.learn_steps) for size in args.sizes}
-        after = matmul_throughput(device)
+        load_before, steal_before, start = [round(x, 2) for x in os.getloadavg()], steal_jiffies(), time.time()
+        probe = ThroughputProbe(device)
+        sizes = {size: benchmark_size(size, device, probe, args.repeats, args.learn_steps) for size in args.sizes}
+        steal_after, elapsed = steal_jiffies(), time.time() - start
+        steal = None
+        if steal_before is not None and steal_after is not None:
+            steal = round(100 * (steal_after - steal_before) / os.sysconf("SC_CLK_TCK") / (elapsed * (os.cpu_count() or 1)), 1)
         name = th.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({cpu_name()})"
         report = {
             "device": name,
             "threads": th.get_num_threads(),
             "torch": th.__version__,
-            "matmul_gflops": max(before, after) / 1e9,
-            "matmul_gflops_before_after": [before / 1e9, after / 1e9],
-            "throughput_note": f"max of before/after: {before / 1e9:.0f}/{after / 1e9:.0f}",
             "load_before": load_before,
             "load_after": [round(x, 2) for x in os.getloadavg()],
+            "steal_percent": steal,
             "sizes": sizes,
         }
         print_table(report)
