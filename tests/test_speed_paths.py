@@ -22,6 +22,7 @@ from sb3_tdmpc.common.layers import (
     mish,
     mlp,
     mlp_on_cat,
+    select_members,
     simnorm,
 )
 from sb3_tdmpc.common.planner import MPPIConfig, plan
@@ -48,10 +49,12 @@ def test_mish_matches_reference_values_and_gradients():
 
 
 @pytest.mark.parametrize("group", [2, 8])
-def test_simnorm_matches_grouped_softmax(group):
+@pytest.mark.parametrize("far_apart", [False, True])
+def test_simnorm_matches_grouped_softmax(group, far_apart):
     th.manual_seed(0)
     x = th.randn(3, 7, 4 * group) * 5
-    x[0, 0, :group] = th.tensor([80.0, -80.0] * (group // 2))  # far apart values within a group
+    if far_apart:  # beyond the range where exp() is safe without subtracting the group max
+        x[0, 0, :group] = th.tensor([100.0, -100.0] * (group // 2))
     reference_x = x.double().requires_grad_(True)
     reference = F.softmax(reference_x.view(3, 7, 4, group), dim=-1).view(3, 7, 4 * group)
     grad = th.randn(3, 7, 4 * group)
@@ -63,6 +66,22 @@ def test_simnorm_matches_grouped_softmax(group):
     th.testing.assert_close(y.double(), reference.detach(), rtol=1e-6, atol=1e-7)
     y.backward(grad)
     th.testing.assert_close(fast_x.grad.double(), reference_x.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_select_members_view_equals_index_select():
+    param = th.randn(5, 7, 3)
+    for first in range(5):
+        for second in range(5):
+            members = th.tensor([first, second])
+            selected = select_members(param, members)
+            th.testing.assert_close(selected, param.index_select(0, members), rtol=0, atol=0)
+            # increasing pairs are views (no copy), the others copies
+            assert (selected.untyped_storage().data_ptr() == param.untyped_storage().data_ptr()) == (second > first)
+    assert select_members(param, None) is param
+    # with a gradient to the parameter, the copy (and its cheap backward) is kept
+    trainable = param.clone().requires_grad_(True)
+    select_members(trainable, th.tensor([1, 3])).sum().backward()
+    assert trainable.grad[[1, 3]].eq(1).all() and trainable.grad[[0, 2, 4]].eq(0).all()
 
 
 def test_dropout_mask_distribution_and_gradient():

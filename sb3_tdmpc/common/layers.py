@@ -14,31 +14,34 @@ from torch import nn
 
 
 def _mish_reciprocal(x: th.Tensor) -> th.Tensor:
-    """``r = 1 / ((1 + e^x)^2 + 1)``, so that ``tanh(softplus(x)) = 1 - 2r`` (e^x = inf gives r = 0: no NaN)."""
-    d = x.exp().add_(1)
-    return d.mul_(d).add_(1).reciprocal_()
+    """
+    ``q = 1 / (1 + e^x + e^2x / 2)``, so that ``tanh(softplus(x)) = 1 - q`` (since ``(1 + e^x)^2 + 1 = 2 / q``); four
+    passes, and e^x = inf gives q = 0: no NaN.
+    """
+    u = x.exp()
+    return u.addcmul_(u, u, value=0.5).add_(1).reciprocal_()
 
 
 class _MishFunction(th.autograd.Function):
-    """Mish with the derivative ``1 - 2r + 4 x sigmoid(x) r (1 - r)`` written out; saves ``x`` and ``r``."""
+    """Mish with the derivative ``1 - q + x sigmoid(x) q (2 - q)`` written out; saves ``x`` and ``q``."""
 
     @staticmethod
     def forward(ctx: Any, x: th.Tensor) -> th.Tensor:
-        r = _mish_reciprocal(x)
-        ctx.save_for_backward(x, r)
-        return th.addcmul(x, x, r, value=-2)
+        q = _mish_reciprocal(x)
+        ctx.save_for_backward(x, q)
+        return th.addcmul(x, x, q, value=-1)
 
     @staticmethod
     def backward(ctx: Any, grad: th.Tensor) -> th.Tensor:
-        x, r = ctx.saved_tensors
-        silu_r = F.silu(x).mul_(th.addcmul(r, r, r, value=-1))  # x sigmoid(x) r (1 - r)
-        return th.addcmul(grad, grad, r, value=-2).addcmul_(grad, silu_r, value=4)
+        x, q = ctx.saved_tensors
+        silu_q = F.silu(x).mul_(th.addcmul(q, q, q, value=-0.5))  # x sigmoid(x) q (1 - q / 2)
+        return th.addcmul(grad, grad, q, value=-1).addcmul_(grad, silu_q, value=2)
 
 
 def mish(x: th.Tensor) -> th.Tensor:
     """
     Mish ``x * tanh(softplus(x))``, equal to :func:`torch.nn.functional.mish` within float rounding, computed as
-    ``x - 2x / ((1 + e^x)^2 + 1)`` (5 cheap elementwise passes instead of log1p and tanh).
+    ``x - x / (1 + e^x + e^2x / 2)`` (5 cheap elementwise passes instead of log1p and tanh).
 
     :param x: any tensor
     :return: tensor of the same shape
@@ -47,8 +50,8 @@ def mish(x: th.Tensor) -> th.Tensor:
         return F.mish(x)  # torch.compile fuses the plain formula into one loop
     if x.requires_grad and th.is_grad_enabled():
         return _MishFunction.apply(x)
-    r = _mish_reciprocal(x)
-    return th.addcmul(x, x, r, value=-2, out=r)
+    q = _mish_reciprocal(x)
+    return th.addcmul(x, x, q, value=-1, out=q)
 
 
 class Mish(nn.Module):
@@ -58,10 +61,28 @@ class Mish(nn.Module):
         return mish(x)
 
 
+# Below this bound exp() neither overflows nor underflows to 0 in float32, so a softmax needs no max subtraction.
+_EXP_SAFE = 80.0
+
+
+def _group_sum(e: th.Tensor) -> th.Tensor:
+    """Sum over the last dimension (a small group) as a batched mat-vec: 2x faster on CPU than ``sum(-1)``."""
+    return (e @ e.new_ones(e.shape[-1], 1)) if e.device.type == "cpu" else e.sum(dim=-1, keepdim=True)
+
+
 def _group_softmax(x: th.Tensor) -> th.Tensor:
-    """Softmax over the last dimension, computed like ``F.softmax``: ``exp(x - max) / sum(exp(x - max))``."""
-    e = (x - x.amax(dim=-1, keepdim=True)).exp_()
-    return e.div_(e.sum(dim=-1, keepdim=True))
+    """
+    Softmax over the last dimension (the groups of :func:`simnorm`). ``exp(x - max)`` needs a max per group and a
+    broadcast subtraction, the slowest passes on CPU; softmax does not change with the shift, so when every ``|x|`` is
+    below ``_EXP_SAFE`` (one full-tensor min/max: SimNorm follows a LayerNorm, so this is the common case) the shift
+    is left out. Either way the result equals ``F.softmax`` within float rounding.
+    """
+    low, high = th.aminmax(x)
+    if max(-low.item(), high.item()) < _EXP_SAFE:
+        e = x.exp()
+    else:
+        e = (x - x.amax(dim=-1, keepdim=True)).exp_()
+    return e.div_(_group_sum(e))
 
 
 class _GroupSoftmaxFunction(th.autograd.Function):
@@ -77,20 +98,21 @@ class _GroupSoftmaxFunction(th.autograd.Function):
     def backward(ctx: Any, grad: th.Tensor) -> th.Tensor:
         (y,) = ctx.saved_tensors
         gy = grad * y
-        return th.addcmul(gy, y, gy.sum(dim=-1, keepdim=True), value=-1)
+        return th.addcmul(gy, y, _group_sum(gy), value=-1)
 
 
 def simnorm(x: th.Tensor, simnorm_dim: int) -> th.Tensor:
     """
     Softmax over each group of ``simnorm_dim`` consecutive features, equal to
-    ``F.softmax(x.view(..., -1, simnorm_dim), dim=-1)`` within float rounding but several times faster for small
-    groups on CPU (a handful of vectorised passes instead of one short softmax per group).
+    ``F.softmax(x.view(..., -1, simnorm_dim), dim=-1)`` within float rounding. On CPU it is computed by
+    :func:`_group_softmax`, several times faster for small groups than one short softmax per group; on other devices
+    (and inside ``torch.compile``) it is ``F.softmax``.
 
     :param x: (..., features), features a multiple of ``simnorm_dim``
     :return: tensor of the same shape
     """
     groups = x.reshape(*x.shape[:-1], -1, simnorm_dim)
-    if th.compiler.is_compiling():
+    if x.device.type != "cpu" or th.compiler.is_compiling():
         return F.softmax(groups, dim=-1).view(x.shape)
     if x.requires_grad and th.is_grad_enabled():
         return _GroupSoftmaxFunction.apply(groups).view(x.shape)
@@ -229,6 +251,27 @@ def mlp_on_cat(net: nn.Sequential, z: th.Tensor, a: th.Tensor) -> th.Tensor:
     return net[1:](x)
 
 
+def select_members(param: th.Tensor, members: th.Tensor | None) -> th.Tensor:
+    """
+    ``param[members]`` for a parameter stacked over ensemble members (dim 0). Two increasing members on CPU, with no
+    gradient to ``param``, are a strided view (any two members are evenly spaced), which saves copying the weights of
+    the 2 Q heads in every planning iteration; otherwise ``index_select``.
+
+    :param param: (num_members, ...)
+    :param members: indices along dim 0 (None: all)
+    :return: (len(members), ...)
+    """
+    if members is None:
+        return param
+    needs_grad = param.requires_grad and th.is_grad_enabled()
+    if param.device.type == "cpu" and members.numel() == 2 and not needs_grad:
+        first, second = members.tolist()
+        if second > first:
+            stride = (param.stride(0) * (second - first), *param.stride()[1:])
+            return param.as_strided((2, *param.shape[1:]), stride, param.storage_offset() + first * param.stride(0))
+    return param.index_select(0, members)
+
+
 class EnsembleLinear(nn.Module):
     """
     ``num_members`` independent linear layers held in one weight tensor, evaluated with one batched matmul.
@@ -257,11 +300,8 @@ class EnsembleLinear(nn.Module):
         :param detach: use the parameters without gradient (inputs keep theirs)
         :return: (members, N, out_dim)
         """
-        weight, bias = self.weight, self.bias
-        if members is not None:
-            weight, bias = weight.index_select(0, members), bias.index_select(0, members)
-        if detach:
-            weight, bias = weight.detach(), bias.detach()
+        weight, bias = (self.weight.detach(), self.bias.detach()) if detach else (self.weight, self.bias)
+        weight, bias = select_members(weight, members), select_members(bias, members)
         if isinstance(x, tuple):
             z, a = x
             weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
@@ -290,11 +330,8 @@ class EnsembleLayerNorm(nn.Module):
         self.bias = nn.Parameter(th.zeros(num_members, 1, dim))
 
     def forward(self, x: th.Tensor, members: th.Tensor | None = None, detach: bool = False) -> th.Tensor:
-        weight, bias = self.weight, self.bias
-        if members is not None:
-            weight, bias = weight.index_select(0, members), bias.index_select(0, members)
-        if detach:
-            weight, bias = weight.detach(), bias.detach()
+        weight, bias = (self.weight.detach(), self.bias.detach()) if detach else (self.weight, self.bias)
+        weight, bias = select_members(weight, members), select_members(bias, members)
         # One F.layer_norm per member, with its affine inside the kernel (and inside its backward), is 2-3x faster than
         # normalising the whole stack and then applying the per-member affine as a broadcast product.
         members_out = zip(x.unbind(0), weight.unbind(0), bias.unbind(0), strict=True)

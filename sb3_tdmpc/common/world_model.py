@@ -199,7 +199,8 @@ class WorldModel(nn.Module):
         if return_type == "all":
             return heads(x, detach=detach).view(self.num_q, *leading_shape, self.num_bins)
         device = generator.device if generator is not None else z.device
-        members = th.randperm(self.num_q, generator=generator, device=device)[:2].to(z.device)
+        # Sorted: min and mean do not depend on the order, and increasing members are a view of the weights on CPU.
+        members = th.randperm(self.num_q, generator=generator, device=device)[:2].sort().values.to(z.device)
         values = two_hot_inv(heads(x, members, detach), self.bins).view(2, *leading_shape, 1)
         if return_type == "min":
             return values.min(dim=0).values
