@@ -13,13 +13,18 @@ from torch import nn
 # explicit backward formulas that keep autograd from saving every intermediate.
 
 
-def _mish_reciprocal(x: th.Tensor) -> th.Tensor:
+def _mish_denominator(x: th.Tensor) -> th.Tensor:
     """
-    ``q = 1 / (1 + e^x + e^2x / 2)``, so that ``tanh(softplus(x)) = 1 - q`` (since ``(1 + e^x)^2 + 1 = 2 / q``); four
-    passes, and e^x = inf gives q = 0: no NaN.
+    ``g = 1 + e^x + e^2x / 2``, so that ``tanh(softplus(x)) = 1 - 1 / g`` (since ``(1 + e^x)^2 + 1 = 2 g``); three
+    passes, and e^x = inf gives g = inf, 1 / g = 0: no NaN.
     """
     u = x.exp()
-    return u.addcmul_(u, u, value=0.5).add_(1).reciprocal_()
+    return u.addcmul_(u, u, value=0.5).add_(1)
+
+
+def _mish_reciprocal(x: th.Tensor) -> th.Tensor:
+    """``q = 1 / g`` of :func:`_mish_denominator`: ``tanh(softplus(x)) = 1 - q``."""
+    return _mish_denominator(x).reciprocal_()
 
 
 class _MishFunction(th.autograd.Function):
@@ -41,7 +46,8 @@ class _MishFunction(th.autograd.Function):
 def mish(x: th.Tensor) -> th.Tensor:
     """
     Mish ``x * tanh(softplus(x))``, equal to :func:`torch.nn.functional.mish` within float rounding, computed as
-    ``x - x / (1 + e^x + e^2x / 2)`` (5 cheap elementwise passes instead of log1p and tanh).
+    ``x - x / (1 + e^x + e^2x / 2)`` (4 cheap elementwise passes instead of log1p and tanh; 5 when autograd needs
+    the derivative).
 
     :param x: any tensor
     :return: tensor of the same shape
@@ -50,8 +56,8 @@ def mish(x: th.Tensor) -> th.Tensor:
         return F.mish(x)  # torch.compile fuses the plain formula into one loop
     if x.requires_grad and th.is_grad_enabled():
         return _MishFunction.apply(x)
-    q = _mish_reciprocal(x)
-    return th.addcmul(x, x, q, value=-1, out=q)
+    g = _mish_denominator(x)
+    return th.addcdiv(x, x, g, value=-1, out=g)
 
 
 class Mish(nn.Module):
