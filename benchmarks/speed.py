@@ -19,6 +19,7 @@ and for the official FLOPs, with the load average and the hypervisor steal time 
 
     python benchmarks/speed.py                      # sizes 1 and 5, cpu (+ cuda)
     python benchmarks/speed.py --sizes 5 --devices cpu --repeats 9 --learn-steps 30
+    python benchmarks/speed.py --compile            # the compile=True networks (compiled in the warm-up calls)
 """
 
 import argparse
@@ -181,7 +182,9 @@ def official_flops(model: TDMPC2, n_envs: int) -> dict[str, int]:
     return {"plan": 2 * n_envs * plan, "update": 2 * update}
 
 
-def benchmark_size(size: int, device: th.device, probe: ThroughputProbe, repeats: int, learn_steps: int) -> dict[str, Any]:
+def benchmark_size(
+    size: int, device: th.device, probe: ThroughputProbe, repeats: int, learn_steps: int, compile: bool = False
+) -> dict[str, Any]:
     env, env_name = make_env()
     model = TDMPC2("MlpPolicy", env, policy_kwargs=dict(model_size=size), learning_starts=1000, device=device, seed=0)
     # Seed phase (random actions, no update), then skip the one-off burst of `learning_starts` pretraining updates.
@@ -189,9 +192,10 @@ def benchmark_size(size: int, device: th.device, probe: ThroughputProbe, repeats
     model.seed_updates_done = True
     rng = np.random.default_rng(0)
     parameters = sum(p.numel() for p in model.policy.parameters())
-    results: dict[str, Any] = {"env": env_name, "model_size": size, "parameters": parameters}
+    results: dict[str, Any] = {"env": env_name, "model_size": size, "parameters": parameters, "compile": compile}
     official = official_flops(model, 1)
 
+    calls: dict[str, Callable[[], None]] = {}
     for n_envs in (1, 8):
         obs = rng.normal(size=(n_envs, OBS_DIM)).astype(np.float32)
         state = [None]
@@ -199,13 +203,24 @@ def benchmark_size(size: int, device: th.device, probe: ThroughputProbe, repeats
         def predict(obs=obs, state=state) -> None:
             _, state[0] = model.predict(obs, state[0])
 
-        samples = measure(predict, probe, repeats)
-        results[f"predict_{n_envs}"] = summarize(samples, count_flops(predict), n_envs * official["plan"])
+        calls[f"predict_{n_envs}"] = predict
 
     def update() -> None:
         model.train(gradient_steps=1, batch_size=model.batch_size)
 
-    results["update"] = summarize(measure(update, probe, repeats), count_flops(update), official["update"])
+    calls["update"] = update
+    # FLOPs are counted on the eager networks (the same math), before any compilation.
+    flops = {name: count_flops(fn) for name, fn in calls.items()}
+    flops["learn_step"] = count_flops(lambda: model.learn(1, reset_num_timesteps=False, log_interval=None))
+    if compile:
+        model.compile = True
+        model.policy.world_model.compile()
+
+    for name, fn in calls.items():
+        n_envs = int(name.split("_")[1]) if name.startswith("predict") else 1
+        official_count = n_envs * official["plan"] if name.startswith("predict") else official["update"]
+        # compiling happens in the warm-up calls, outside the timings
+        results[name] = summarize(measure(fn, probe, repeats, warmup=4 if compile else 2), flops[name], official_count)
 
     chunk = max(1, learn_steps // repeats)
 
@@ -213,8 +228,7 @@ def benchmark_size(size: int, device: th.device, probe: ThroughputProbe, repeats
         model.learn(chunk, reset_num_timesteps=False, log_interval=None)
 
     samples = [(t / chunk, g) for t, g in measure(learn_chunk, probe, max(1, learn_steps // chunk), warmup=1)]
-    step_flops = count_flops(lambda: model.learn(1, reset_num_timesteps=False, log_interval=None))
-    results["learn_step"] = summarize(samples, step_flops, official["plan"] + official["update"])
+    results["learn_step"] = summarize(samples, flops["learn_step"], official["plan"] + official["update"])
     results["learn_step"]["steps_per_s"] = 1e3 / results["learn_step"]["median_ms"]
     env.close()
     return results
@@ -222,7 +236,8 @@ def benchmark_size(size: int, device: th.device, probe: ThroughputProbe, repeats
 
 def print_table(report: dict[str, Any]) -> None:
     print(
-        f"\ndevice {report['device']}, {report['threads']} threads, torch {report['torch']}; load average "
+        f"\ndevice {report['device']}{' (compile=True)' if report.get('compile') else ''}, {report['threads']} threads, "
+        f"torch {report['torch']}; load average "
         f"{report['load_before']} -> {report['load_after']}; hypervisor steal {report['steal_percent']}% of the run"
     )
     columns = f"{'time ms':>9} {'GFLOP':>7} {'official GFLOP':>14} {'GFLOP/s':>8} {'ratio':>6} {'ratio vs official':>17}"
@@ -253,7 +268,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7, help="timed calls per measurement (median)")
     parser.add_argument("--learn-steps", type=int, default=20, help="timed env steps of learn after the seed phase")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's default)")
-    parser.add_argument("--output", default="benchmarks/results/speed_{device}.json", help="JSON path, {device} replaced")
+    parser.add_argument("--compile", action="store_true", help="time the compile=True networks (torch.compile)")
+    parser.add_argument(
+        "--output",
+        default="benchmarks/results/speed_{device}.json",
+        help="JSON path, {device} replaced by cpu/cuda (with --compile: cpu_compile/cuda_compile)",
+    )
     args = parser.parse_args()
     if args.threads is not None:
         th.set_num_threads(args.threads)
@@ -262,7 +282,7 @@ def main() -> None:
         device = th.device(device_name)
         load_before, steal_before, start = [round(x, 2) for x in os.getloadavg()], steal_jiffies(), time.time()
         probe = ThroughputProbe(device)
-        sizes = {size: benchmark_size(size, device, probe, args.repeats, args.learn_steps) for size in args.sizes}
+        sizes = {size: benchmark_size(size, device, probe, args.repeats, args.learn_steps, args.compile) for size in args.sizes}
         steal_after, elapsed = steal_jiffies(), time.time() - start
         steal = None
         if steal_before is not None and steal_after is not None:
@@ -270,6 +290,7 @@ def main() -> None:
         name = th.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({cpu_name()})"
         report = {
             "device": name,
+            "compile": args.compile,
             "threads": th.get_num_threads(),
             "torch": th.__version__,
             "load_before": load_before,
@@ -278,7 +299,7 @@ def main() -> None:
             "sizes": sizes,
         }
         print_table(report)
-        path = Path(args.output.format(device=device.type))
+        path = Path(args.output.format(device=device.type + ("_compile" if args.compile else "")))
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(report, indent=2))
         print(f"written to {path}")
