@@ -282,7 +282,9 @@ def main() -> None:
         device = th.device(device_name)
         load_before, steal_before, start = [round(x, 2) for x in os.getloadavg()], steal_jiffies(), time.time()
         probe = ThroughputProbe(device)
-        sizes = {size: benchmark_size(size, device, probe, args.repeats, args.learn_steps, args.compile) for size in args.sizes}
+        sizes = {
+            size: benchmark_size(size, device, probe, args.repeats, args.learn_steps, args.compile) for size in args.sizes
+        }
         steal_after, elapsed = steal_jiffies(), time.time() - start
         steal = None
         if steal_before is not None and steal_after is not None:

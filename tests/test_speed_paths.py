@@ -348,3 +348,14 @@ def test_compile_option_learns_predicts_and_saves(tmp_path):
     loaded = TDMPC2.load(tmp_path / "compiled.zip")
     assert loaded.compile
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], actions, rtol=1e-4, atol=1e-4)
+
+
+def test_speed_ab_rejects_a_path_that_is_not_a_source_tree(tmp_path, monkeypatch, capsys):
+    spec = importlib.util.spec_from_file_location("speed_ab", Path(__file__).parents[1] / "benchmarks" / "speed_ab.py")
+    speed_ab = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(speed_ab)
+    repo = Path(__file__).parents[1]
+    monkeypatch.setattr("sys.argv", ["speed_ab.py", str(tmp_path), str(repo)])
+    with pytest.raises(SystemExit):
+        speed_ab.main()
+    assert f"{tmp_path} is not a source tree root" in capsys.readouterr().err
