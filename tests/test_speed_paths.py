@@ -359,3 +359,25 @@ def test_speed_ab_rejects_a_path_that_is_not_a_source_tree(tmp_path, monkeypatch
     with pytest.raises(SystemExit):
         speed_ab.main()
     assert f"{tmp_path} is not a source tree root" in capsys.readouterr().err
+
+
+def test_adam_steps_are_fused_by_default_and_equal_the_foreach_step():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    assert model.policy.optimizer.defaults["fused"] and model.policy.pi_optimizer.defaults["fused"]
+    assert model.policy.optimizer_kwargs == {}  # the saved constructor arguments stay the user's
+    chosen = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(policy_kwargs=dict(optimizer_kwargs=dict(foreach=True))))
+    assert chosen.policy.optimizer.defaults["foreach"] and not chosen.policy.optimizer.defaults["fused"]
+    # the fused step computes the same Adam update
+    th.manual_seed(0)
+    start = [p.detach().clone() for p in model.policy.world_model.world_model_parameters()]
+    trajectories = []
+    for implementation in (dict(fused=True), dict(foreach=True)):
+        params = [th.nn.Parameter(p.clone()) for p in start]
+        optimizer = th.optim.Adam(params, lr=3e-4, **implementation)
+        for step in range(3):
+            for i, p in enumerate(params):
+                p.grad = th.sin(th.arange(p.numel(), dtype=th.float32) * (i + 1) + step).view_as(p)
+            optimizer.step()
+        trajectories.append(params)
+    for fused, foreach in zip(*trajectories, strict=True):
+        th.testing.assert_close(fused, foreach, rtol=1e-6, atol=1e-7)

@@ -77,8 +77,9 @@ class TDMPC2Policy(BasePolicy):
     :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
     :param normalize_images: scale uint8 images to [0, 1] (CnnPolicy)
     :param optimizer_class: optimizer of the world model and of the policy prior
-    :param optimizer_kwargs: extra arguments of the world-model optimizer
-    :param pi_optimizer_kwargs: extra arguments of the policy-prior optimizer (default ``eps=1e-5``)
+    :param optimizer_kwargs: extra arguments of the world-model optimizer (Adam/AdamW get ``fused=True`` unless
+        ``fused``, ``foreach`` or ``differentiable`` is given: one kernel per parameter, same update)
+    :param pi_optimizer_kwargs: extra arguments of the policy-prior optimizer (default ``eps=1e-5``; ``fused`` likewise)
     """
 
     policy_name: ClassVar[str] = "MlpPolicy"
@@ -173,13 +174,25 @@ class TDMPC2Policy(BasePolicy):
                 {"params": other_params, "lr": learning_rate, "lr_scale": 1.0},
             ],
             lr=learning_rate,
-            **self.optimizer_kwargs,
+            **self._with_fused_step(self.optimizer_kwargs),
         )
         self.pi_optimizer = self.optimizer_class(
             [{"params": list(model.policy_prior.parameters()), "lr": learning_rate, "lr_scale": 1.0}],
             lr=learning_rate,
-            **self.pi_optimizer_kwargs,
+            **self._with_fused_step(self.pi_optimizer_kwargs),
         )
+
+    def _with_fused_step(self, optimizer_kwargs: dict[str, Any]) -> dict[str, Any]:
+        """
+        ``optimizer_kwargs`` plus ``fused=True`` for Adam/AdamW when the user chose no implementation: the fused step
+        computes the same update in one pass per parameter (on CPU 3-4x faster than the default ``foreach`` step,
+        about 8 ms of a default-size update). CPU support needs torch >= 2.4.
+        """
+        chosen = {"fused", "foreach", "differentiable"} & set(optimizer_kwargs)
+        torch_version = tuple(int(part) for part in th.__version__.split("+")[0].split(".")[:2])
+        if chosen or not issubclass(self.optimizer_class, th.optim.Adam | th.optim.AdamW) or torch_version < (2, 4):
+            return optimizer_kwargs
+        return {**optimizer_kwargs, "fused": True}
 
     def make_encoder(self) -> StateEncoder | PixelEncoder:
         """The observation-space-specific part of the encoder (vectors and dicts of vectors)."""
