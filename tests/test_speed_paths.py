@@ -367,6 +367,8 @@ def test_adam_steps_are_fused_by_default_and_equal_the_foreach_step():
     assert model.policy.optimizer_kwargs == {}  # the saved constructor arguments stay the user's
     chosen = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(policy_kwargs=dict(optimizer_kwargs=dict(foreach=True))))
     assert chosen.policy.optimizer.defaults["foreach"] and not chosen.policy.optimizer.defaults["fused"]
+    other = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(policy_kwargs=dict(optimizer_class=th.optim.RMSprop)))
+    assert not other.policy.optimizer.defaults.get("fused")  # only Adam/AdamW are switched
     # the fused step computes the same Adam update
     th.manual_seed(0)
     start = [p.detach().clone() for p in model.policy.world_model.world_model_parameters()]

@@ -190,7 +190,8 @@ class TDMPC2Policy(BasePolicy):
         """
         chosen = {"fused", "foreach", "differentiable"} & set(optimizer_kwargs)
         torch_version = tuple(int(part) for part in th.__version__.split("+")[0].split(".")[:2])
-        if chosen or not issubclass(self.optimizer_class, th.optim.Adam | th.optim.AdamW) or torch_version < (2, 4):
+        is_adam = isinstance(self.optimizer_class, type) and issubclass(self.optimizer_class, th.optim.Adam | th.optim.AdamW)
+        if chosen or not is_adam or torch_version < (2, 4):
             return optimizer_kwargs
         return {**optimizer_kwargs, "fused": True}
 
