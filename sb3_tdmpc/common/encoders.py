@@ -5,7 +5,7 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from sb3_tdmpc.common.layers import normed_linear
+from sb3_tdmpc.common.layers import Conv2d, normed_linear
 
 
 class FlattenDict(nn.Module):
@@ -100,13 +100,13 @@ class PixelEncoder(nn.Module):
             )
         self.shift_pad = shift_pad
         self.convs = nn.Sequential(
-            nn.Conv2d(in_channels, num_channels, 7, stride=2),
+            Conv2d(in_channels, num_channels, 7, stride=2),
             nn.ReLU(),
-            nn.Conv2d(num_channels, num_channels, 5, stride=2),
+            Conv2d(num_channels, num_channels, 5, stride=2),
             nn.ReLU(),
-            nn.Conv2d(num_channels, num_channels, 3, stride=2),
+            Conv2d(num_channels, num_channels, 3, stride=2),
             nn.ReLU(),
-            nn.Conv2d(num_channels, num_channels, 3, stride=1),
+            Conv2d(num_channels, num_channels, 3, stride=1),
             nn.Flatten(),
         )
         with th.no_grad():

@@ -7,6 +7,8 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_tdmpc.common.precision import cast_weight
+
 # Speed notes (CPU, eager PyTorch). ``F.mish`` and ``F.softmax`` over groups of 8 cost as much as the matmuls of the
 # world model: the first evaluates log1p/tanh per element, the second runs one short reduction per group. ``mish``
 # and ``simnorm`` below give the same values (within float rounding) with a few vectorised passes of cheap ops, and
@@ -181,6 +183,61 @@ def dropout(x: th.Tensor, p: float, training: bool) -> th.Tensor:
     return x * mask
 
 
+def matmul_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None, matmul_dtype: th.dtype) -> th.Tensor:
+    """
+    ``F.linear(x, weight, bias)`` with the product computed in ``matmul_dtype``
+    (:mod:`~sb3_tdmpc.common.precision`): in bfloat16, ``x`` and ``weight`` are rounded to bfloat16, the product is
+    accumulated in float32 and rounded once, and the float32 bias brings the result back to float32. In float32 it is
+    ``F.linear`` itself.
+
+    :param x: (..., in_features) float32 input
+    :param weight: (out_features, in_features)
+    :param bias: (out_features,) or None
+    :param matmul_dtype: dtype of the matrix product
+    :return: (..., out_features), float32
+    """
+    if x.dtype == matmul_dtype == weight.dtype:
+        return F.linear(x, weight, bias)
+    product = F.linear(x.to(matmul_dtype), cast_weight(weight, matmul_dtype))
+    return product.float() if bias is None else product + bias
+
+
+class Linear(nn.Linear):
+    """
+    ``nn.Linear`` (same parameters and state-dict keys) whose matrix product runs in ``matmul_dtype``
+    (float32 unless the world model's precision sets it, see :func:`set_matmul_dtype`).
+    """
+
+    matmul_dtype: th.dtype = th.float32
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return matmul_linear(x, self.weight, self.bias, self.matmul_dtype)
+
+
+class Conv2d(nn.Conv2d):
+    """``nn.Conv2d`` whose convolution runs in ``matmul_dtype``, with a float32 output (as :class:`Linear`)."""
+
+    matmul_dtype: th.dtype = th.float32
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if x.dtype == self.matmul_dtype == self.weight.dtype:
+            return super().forward(x)
+        product = self._conv_forward(x.to(self.matmul_dtype), cast_weight(self.weight, self.matmul_dtype), None)
+        return product.float() if self.bias is None else product + self.bias.view(-1, 1, 1)
+
+
+def set_matmul_dtype(module: nn.Module, dtype: th.dtype) -> None:
+    """
+    Set the matrix-product dtype of every :class:`Linear`, :class:`Conv2d` and :class:`EnsembleLinear` in ``module``.
+
+    :param module: a network
+    :param dtype: th.float32 or th.bfloat16
+    """
+    for layer in module.modules():
+        if isinstance(layer, Linear | Conv2d | EnsembleLinear):
+            layer.matmul_dtype = dtype
+
+
 def normed_linear(in_dim: int, out_dim: int, dropout: float = 0.0, activation: nn.Module | None = None) -> nn.Sequential:
     """
     ``Linear -> [Dropout] -> LayerNorm -> activation`` (Mish unless another activation is given).
@@ -191,7 +248,7 @@ def normed_linear(in_dim: int, out_dim: int, dropout: float = 0.0, activation: n
     :param activation: activation module, Mish by default
     :return: the block
     """
-    block: list[nn.Module] = [nn.Linear(in_dim, out_dim)]
+    block: list[nn.Module] = [Linear(in_dim, out_dim)]
     if dropout > 0:
         block.append(nn.Dropout(dropout))
     block += [nn.LayerNorm(out_dim), activation if activation is not None else Mish()]
@@ -215,7 +272,7 @@ def mlp(
     dims = [in_dim, *hidden_dims]
     layers: list[nn.Module] = [normed_linear(dims[i], dims[i + 1], dropout * (i == 0)) for i in range(len(dims) - 1)]
     if output_activation is None:
-        layers.append(nn.Linear(dims[-1], out_dim))
+        layers.append(Linear(dims[-1], out_dim))
     else:
         layers.append(normed_linear(dims[-1], out_dim, activation=output_activation))
     return nn.Sequential(*layers)
@@ -234,8 +291,9 @@ def linear_on_cat(linear: nn.Linear, z: th.Tensor, a: th.Tensor) -> th.Tensor:
     """
     if z.shape[:-1] == a.shape[:-1]:
         return linear(th.cat([z, a], dim=-1))
-    weight_z, weight_a = linear.weight.split([z.shape[-1], a.shape[-1]], dim=1)
-    return F.linear(a, weight_a, linear.bias) + F.linear(z, weight_z)
+    matmul_dtype = getattr(linear, "matmul_dtype", th.float32)
+    weight_z, weight_a = cast_weight(linear.weight, matmul_dtype).split([z.shape[-1], a.shape[-1]], dim=1)
+    return matmul_linear(a, weight_a, linear.bias, matmul_dtype) + matmul_linear(z, weight_z, None, matmul_dtype)
 
 
 def mlp_on_cat(net: nn.Sequential, z: th.Tensor, a: th.Tensor) -> th.Tensor:
@@ -280,12 +338,15 @@ def select_members(param: th.Tensor, members: th.Tensor | None) -> th.Tensor:
 
 class EnsembleLinear(nn.Module):
     """
-    ``num_members`` independent linear layers held in one weight tensor, evaluated with one batched matmul.
+    ``num_members`` independent linear layers held in one weight tensor, evaluated with one batched matmul (in
+    ``matmul_dtype``, as :class:`Linear`).
 
     :param num_members: ensemble size
     :param in_dim: input features
     :param out_dim: output features
     """
+
+    matmul_dtype: th.dtype = th.float32
 
     def __init__(self, num_members: int, in_dim: int, out_dim: int):
         super().__init__()
@@ -308,13 +369,23 @@ class EnsembleLinear(nn.Module):
         """
         weight, bias = (self.weight.detach(), self.bias.detach()) if detach else (self.weight, self.bias)
         weight, bias = select_members(weight, members), select_members(bias, members)
+        count = weight.shape[0]
+        if weight.dtype != self.matmul_dtype:
+            # Products in bfloat16 (inputs cast before the stride-0 expand, so nothing is copied per member), then the
+            # float32 bias: float32 outputs, as matmul_linear.
+            weight = cast_weight(weight, self.matmul_dtype)
+            if isinstance(x, tuple):
+                z, a = (part.to(self.matmul_dtype) for part in x)
+                weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
+                return th.bmm(a.expand(count, *a.shape), weight_a) + bias + th.bmm(z.expand(count, *z.shape), weight_z)
+            x = x.to(self.matmul_dtype)
+            return th.bmm(x.expand(count, *x.shape) if x.dim() == 2 else x, weight) + bias
         if isinstance(x, tuple):
             z, a = x
             weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
-            count = weight.shape[0]
             return th.bmm(z.expand(count, *z.shape), weight_z) + th.baddbmm(bias, a.expand(count, *a.shape), weight_a)
         if x.dim() == 2:
-            x = x.expand(weight.shape[0], *x.shape)  # a stride-0 view: one batched matmul, no copy
+            x = x.expand(count, *x.shape)  # a stride-0 view: one batched matmul, no copy
         return th.baddbmm(bias, x, weight)
 
     def extra_repr(self) -> str:

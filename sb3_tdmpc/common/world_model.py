@@ -8,7 +8,8 @@ import torch as th
 from torch import nn
 
 from sb3_tdmpc.common.distributional import two_hot_inv
-from sb3_tdmpc.common.layers import EnsembleLinear, QEnsemble, SimNorm, mlp, mlp_on_cat
+from sb3_tdmpc.common.layers import EnsembleLinear, QEnsemble, SimNorm, mlp, mlp_on_cat, set_matmul_dtype
+from sb3_tdmpc.common.precision import DTYPES
 
 QReturnType = Literal["min", "avg", "all"]
 
@@ -43,6 +44,8 @@ class WorldModel(nn.Module):
     :param episodic: build the termination head
     :param log_std_min: lower bound of the policy prior log-std
     :param log_std_max: upper bound of the policy prior log-std
+    :param precision: "float32" or "bfloat16": the dtype of the matrix products (:mod:`~sb3_tdmpc.common.precision`;
+        everything else is float32 either way)
     """
 
     def __init__(
@@ -61,6 +64,7 @@ class WorldModel(nn.Module):
         episodic: bool = False,
         log_std_min: float = -10.0,
         log_std_max: float = 2.0,
+        precision: str = "float32",
     ):
         super().__init__()
         if num_q < 2:
@@ -90,6 +94,18 @@ class WorldModel(nn.Module):
         self.register_buffer("q_scale", th.ones(1))
         self._init_weights()
         self.target_q = copy.deepcopy(self.q_ensemble).requires_grad_(False)
+        self.set_precision(precision)
+
+    def set_precision(self, precision: str) -> None:
+        """
+        Set the dtype of every matrix product of the world model (weights and everything else stay float32).
+
+        :param precision: "float32" or "bfloat16"
+        """
+        if precision not in DTYPES:
+            raise ValueError(f"precision={precision!r}: the world model takes one of {tuple(DTYPES)} (resolve 'auto' first).")
+        self.precision = precision
+        set_matmul_dtype(self, DTYPES[precision])
 
     def _init_weights(self) -> None:
         """Truncated normal (std 0.02) weights, zero biases, zero last layer of the reward and Q heads."""

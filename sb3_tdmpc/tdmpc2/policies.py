@@ -11,6 +11,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
+from sb3_tdmpc.common.precision import reuse_weight_casts
 from sb3_tdmpc.common.world_model import WorldModel
 
 # enc_dim / mlp_dim / latent_dim / num_enc_layers / num_q of the published model sizes (millions of parameters).
@@ -74,6 +75,8 @@ class TDMPC2Policy(BasePolicy):
     :param log_std_max: upper bound of the policy prior log-std
     :param episodic: build the termination head (set by the algorithm)
     :param enc_lr_scale: learning-rate multiplier of the encoder (set by the algorithm)
+    :param precision: "float32" or "bfloat16", the dtype of the matrix products (resolved by the algorithm, see
+        :mod:`~sb3_tdmpc.common.precision`)
     :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
     :param normalize_images: scale uint8 images to [0, 1] (CnnPolicy)
     :param optimizer_class: optimizer of the world model and of the policy prior
@@ -105,6 +108,7 @@ class TDMPC2Policy(BasePolicy):
         log_std_max: float = 2.0,
         episodic: bool = False,
         enc_lr_scale: float = 0.3,
+        precision: str = "float32",
         num_channels: int = 32,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -142,9 +146,9 @@ class TDMPC2Policy(BasePolicy):
         self.num_channels = num_channels
         self.pi_optimizer_kwargs = {"eps": 1e-5} if pi_optimizer_kwargs is None else pi_optimizer_kwargs
         self.planner_config = MPPIConfig()
-        self._build(lr_schedule)
+        self._build(lr_schedule, precision)
 
-    def _build(self, lr_schedule: Schedule) -> None:
+    def _build(self, lr_schedule: Schedule, precision: str) -> None:
         encoder = self.make_encoder()
         self.world_model = WorldModel(
             encoder,
@@ -161,6 +165,7 @@ class TDMPC2Policy(BasePolicy):
             episodic=self.episodic,
             log_std_min=self.log_std_min,
             log_std_max=self.log_std_max,
+            precision=precision,
         )
         learning_rate = lr_schedule(1)
         model = self.world_model
@@ -195,6 +200,11 @@ class TDMPC2Policy(BasePolicy):
             return optimizer_kwargs
         return {**optimizer_kwargs, "fused": True}
 
+    @property
+    def precision(self) -> str:
+        """The dtype of the world model's matrix products, "float32" or "bfloat16" (:meth:`WorldModel.set_precision`)."""
+        return self.world_model.precision
+
     def make_encoder(self) -> StateEncoder | PixelEncoder:
         """The observation-space-specific part of the encoder (vectors and dicts of vectors)."""
         return StateEncoder(self.observation_space, self.enc_dim, self.num_enc_layers)  # type: ignore[arg-type]
@@ -218,6 +228,7 @@ class TDMPC2Policy(BasePolicy):
             log_std_max=self.log_std_max,
             episodic=self.episodic,
             enc_lr_scale=self.enc_lr_scale,
+            precision=self.precision,
             num_channels=self.num_channels,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
@@ -243,8 +254,9 @@ class TDMPC2Policy(BasePolicy):
         if deterministic:
             generator = th.Generator(device=self.device)
             generator.manual_seed(0)
-        z = self.world_model.encode(self.preprocess(obs))
-        return plan(self.world_model, z, warm_start_mean.to(self.device), self.planner_config, explore, generator)
+        with th.no_grad(), reuse_weight_casts():  # the weights are fixed during one planning call
+            z = self.world_model.encode(self.preprocess(obs))
+            return plan(self.world_model, z, warm_start_mean.to(self.device), self.planner_config, explore, generator)
 
     def initial_state(self, n_envs: int) -> np.ndarray:
         """Warm-start means of ``n_envs`` environments at episode start (zeros)."""

@@ -17,6 +17,7 @@ from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuf
 from sb3_tdmpc.common.distributional import soft_ce
 from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length
 from sb3_tdmpc.common.planner import MPPIConfig
+from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 SelfTDMPC2 = TypeVar("SelfTDMPC2", bound="TDMPC2")
@@ -61,6 +62,10 @@ class TDMPC2(OffPolicyAlgorithm):
     :param policy_constraint: TD-M(PC)^2: add ``-beta * log N(pi_sample; planner mean, planner std)`` to the policy loss
     :param prior_coef: TD-M(PC)^2 coefficient; ``beta = prior_coef * action_dim / 61``
     :param constraint_q_scale_threshold: the constraint is active once the Q scale exceeds this value
+    :param precision: dtype of the matrix products: "float32", "bfloat16" (products with bfloat16 inputs and float32
+        accumulation; weights, optimizer states, losses and planning stay float32, see
+        :mod:`~sb3_tdmpc.common.precision`) or "auto" (bfloat16 where the device multiplies it natively: CUDA capability
+        >= 8.0, CPUs with AMX or AVX512-BF16); change it on a built model with :meth:`set_precision`
     :param compile: ``torch.compile`` the world model's networks (:meth:`WorldModel.compile`, default inductor mode,
         no CUDA graphs): fuses each ``Linear -> LayerNorm -> Mish`` chain (and its backward) into few kernels, which
         mostly helps on GPUs. Compiling takes a minute or two at the first plans and updates; on CPU the eager path is
@@ -119,6 +124,7 @@ class TDMPC2(OffPolicyAlgorithm):
         policy_constraint: bool = False,
         prior_coef: float = 1.0,
         constraint_q_scale_threshold: float = 2.0,
+        precision: str = "float32",
         compile: bool = False,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -179,6 +185,7 @@ class TDMPC2(OffPolicyAlgorithm):
         self.policy_constraint = policy_constraint
         self.prior_coef = prior_coef
         self.constraint_q_scale_threshold = constraint_q_scale_threshold
+        self.precision = precision
         self.compile = compile
         # Burst of `learning_starts` updates at the end of the seed phase (done once per model).
         self.seed_updates_done = False
@@ -258,14 +265,31 @@ class TDMPC2(OffPolicyAlgorithm):
                 f"replay_buffer_kwargs['horizon']={self.replay_buffer_kwargs['horizon']} differs from horizon={self.horizon}."
             )
         self.replay_buffer_kwargs["horizon"] = self.horizon
-        for name in ("episodic", "enc_lr_scale"):
-            if self.policy_kwargs.get(name, getattr(self, name)) != getattr(self, name):
+        derived = dict(
+            episodic=self.episodic, enc_lr_scale=self.enc_lr_scale, precision=resolve_precision(self.precision, self.device)
+        )
+        for name, value in derived.items():
+            if self.policy_kwargs.get(name, value) != value:
                 raise ValueError(f"Set {name} on TDMPC2 itself, not in policy_kwargs.")
-            self.policy_kwargs[name] = getattr(self, name)
-        super()._setup_model()
+        # The policy gets the derived settings, the stored policy_kwargs stay the user's (so load(policy_kwargs=...) works).
+        user_policy_kwargs = self.policy_kwargs
+        self.policy_kwargs = {**user_policy_kwargs, **derived}
+        try:
+            super()._setup_model()
+        finally:
+            self.policy_kwargs = user_policy_kwargs
         self.policy.planner_config = planner_config
         if self.compile:
             self.policy.world_model.compile()
+
+    def set_precision(self, precision: str) -> None:
+        """
+        Change the dtype of the matrix products of a built model (weights and optimizer states are float32 either way).
+
+        :param precision: "float32", "bfloat16" or "auto"
+        """
+        self.policy.world_model.set_precision(resolve_precision(precision, self.device))
+        self.precision = precision
 
     def _setup_learn(
         self,
@@ -371,6 +395,7 @@ class TDMPC2(OffPolicyAlgorithm):
         for name, value in zip(names, means, strict=True):
             self.logger.record(f"train/{name}", float(value))
         self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
+        self.logger.record("train/precision", self.policy.precision)
         self.logger.record("train/update_time_ms", elapsed_ms / gradient_steps)
         if self._plan_times_ms:
             self.logger.record("train/plan_time_ms", float(np.mean(self._plan_times_ms)))
