@@ -309,6 +309,22 @@ def test_reset_forgets_everything():
     assert sampled_windows(buffer, 10, 32, 3, {}) == {(100, 0), (101, 0)}
 
 
+def test_truncate_last_episodes_keeps_terminations():
+    np.random.seed(11)
+    ends: Ends = {(4, 0): "term"}
+    buffer = make_buffer(2 * 16, n_envs=2, horizon=2)
+    fill(buffer, 0, 5, ends)
+    buffer.truncate_last_episodes()
+    # env 0 had terminated: still a termination; env 1 was running: cut as a time-limit end
+    np.testing.assert_array_equal(buffer.dones[4], [1, 1])
+    np.testing.assert_array_equal(buffer.timeouts[4], [0, 1])
+    fill(buffer, 5, 8, ends)
+    # check_and_decode also checks that the window (3, 0) still ends with a termination
+    seen = sampled_windows(buffer, 10, 64, 2, ends)
+    assert seen == expected_windows(8, 16, 2, 2, {**ends, (4, 1): "trunc"})
+    assert (3, 0) in seen and (4, 1) not in seen
+
+
 def test_constructor_errors():
     with pytest.raises(
         ValueError, match=r"buffer_size // n_envs = 5 // 2 = 2 .*horizon=3.*buffer_size >= horizon \* n_envs = 6"

@@ -301,12 +301,14 @@ class _SequenceWindowMixin:
         """
         Mark the newest transition of every env column as a time-limit end, so that transitions added after an
         environment reset (e.g. a new ``learn()`` call) never form a window with the interrupted episode.
+        A newest transition that already ends its episode is left as it is (a termination stays a termination).
         """
         if self.pos == 0 and not self.full:
             return
         row = (self.pos - 1) % self.buffer_size
-        self.dones[row] = 1.0
-        self.timeouts[row] = 1.0
+        running = self.dones[row] == 0
+        self.timeouts[row, running] = 1.0
+        self.dones[row, running] = 1.0
 
     def can_sample(self) -> bool:
         """
