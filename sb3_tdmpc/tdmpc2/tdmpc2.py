@@ -17,12 +17,13 @@ from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuf
 from sb3_tdmpc.common.distributional import soft_ce
 from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length
 from sb3_tdmpc.common.planner import MPPIConfig
+from sb3_tdmpc.common.replay_io import ReplayIOMixin
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 SelfTDMPC2 = TypeVar("SelfTDMPC2", bound="TDMPC2")
 
 
-class TDMPC2(OffPolicyAlgorithm):
+class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
     """
     TD-MPC2: Scalable, Robust World Models for Continuous Control (Hansen, Su and Wang, ICLR 2024).
     Paper: https://arxiv.org/abs/2310.16828 ; official code: https://github.com/nicklashansen/tdmpc2
