@@ -1,18 +1,26 @@
-"""Atomic model and replay buffer saves (sb3_tdmpc.common.replay_io)."""
+"""Atomic model and replay buffer saves, and checked replay buffer loads (sb3_tdmpc.common.replay_io)."""
 
 import copy
 import io
 import os
 import pickle
+import re
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.save_util import save_to_pkl
 
 from sb3_tdmpc import TDMPC2
-from tests.conftest import small_kwargs
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from tests.conftest import DictObsEnv, small_kwargs
+
+
+class SubclassedSequenceReplayBuffer(SequenceReplayBuffer):
+    """A user's buffer class (at module level so that it can be pickled)."""
 
 
 def buffer_state(buffer) -> dict:
@@ -41,6 +49,10 @@ def short_pendulum() -> gym.Env:
     return gym.wrappers.TimeLimit(gym.make("Pendulum-v1"), max_episode_steps=25)
 
 
+def short_dict_env() -> gym.Env:
+    return DictObsEnv(max_steps=16)
+
+
 @pytest.fixture
 def pendulum_model() -> TDMPC2:
     return collected_model(short_pendulum())
@@ -48,6 +60,34 @@ def pendulum_model() -> TDMPC2:
 
 def files_in(folder) -> list[str]:
     return sorted(os.listdir(folder))
+
+
+# DictObsEnv has no spec to read the episode length from: gamma is given
+@pytest.mark.parametrize(
+    "policy, make_env, extra", [("MlpPolicy", short_pendulum, {}), ("MultiInputPolicy", short_dict_env, {"gamma": 0.95})]
+)
+def test_replay_buffer_round_trip(tmp_path, policy, make_env, extra):
+    model = collected_model(make_env(), policy, **extra)
+    saved = buffer_state(model.replay_buffer)
+    row = model.replay_buffer.pos - 1
+    # episodes of 25 (16) steps: ends at steps 24, 49 (15, 31, 47) and the newest step (59) is mid-episode
+    assert model.replay_buffer.timeouts.sum() >= 2 and model.replay_buffer.dones[row, 0] == 0
+    assert model.replay_buffer.n_valid_windows < 50 - model.horizon + 1
+
+    model.save_replay_buffer(tmp_path / "buffer")
+    assert files_in(tmp_path) == ["buffer.pkl"]
+    fresh = TDMPC2(policy, make_env(), **small_kwargs(buffer_size=50, learning_starts=100, **extra))
+    fresh.load_replay_buffer(tmp_path / "buffer", truncate_last_traj=False)
+    assert fresh.replay_buffer is not model.replay_buffer and type(fresh.replay_buffer) is type(model.replay_buffer)
+    assert fresh.replay_buffer.device == fresh.device
+    np.testing.assert_equal(buffer_state(fresh.replay_buffer), saved)
+    assert (fresh.replay_buffer.pos, fresh.replay_buffer.full) == (10, True)
+
+    # truncate_last_traj=True (the default): the newest transition becomes a time-limit end, nothing else changes
+    fresh.load_replay_buffer(tmp_path / "buffer.pkl")
+    truncated = copy.deepcopy(saved)
+    truncated["dones"][row] = truncated["timeouts"][row] = 1.0
+    np.testing.assert_equal(buffer_state(fresh.replay_buffer), truncated)
 
 
 @pytest.mark.parametrize("error", [KeyboardInterrupt(), OSError(28, "No space left on device")])
@@ -151,3 +191,101 @@ def test_sb3_path_conventions(pendulum_model, tmp_path):
     model.save(tmp_path / "new" / "model")
     assert files_in(tmp_path / "new") == ["buffer.pkl", "model.zip"]
     assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+
+
+OBS_SPACE = gym.make("Pendulum-v1").observation_space
+ACTION_SPACE = gym.make("Pendulum-v1").action_space
+OTHER_OBS_SPACE = spaces.Box(-8.0, 8.0, (4,), np.float32)
+OTHER_ACTION_SPACE = spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+
+def sequence_buffer(buffer_class=SequenceReplayBuffer, observation_space=OBS_SPACE, action_space=ACTION_SPACE, **kwargs):
+    return buffer_class(100, observation_space, action_space, device="cpu", **{"horizon": 3, **kwargs})
+
+
+@pytest.fixture
+def small_model(pendulum) -> TDMPC2:
+    model = TDMPC2("MlpPolicy", pendulum, **small_kwargs())
+    assert (model.horizon, model.n_envs) == (3, 1)
+    assert model.observation_space == OBS_SPACE and model.action_space == ACTION_SPACE
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        model.replay_buffer.add(
+            rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), rng.uniform(-1, 1, (1, 1)), rng.normal(size=1), [False], [{}]
+        )
+    return model
+
+
+@pytest.mark.parametrize(
+    "saved, message",
+    [
+        (
+            lambda: ReplayBuffer(100, OBS_SPACE, ACTION_SPACE, device="cpu"),
+            r"holds a stable_baselines3\.common\.buffers\.ReplayBuffer, not a sequence replay buffer "
+            r"\(SequenceReplayBuffer or DictSequenceReplayBuffer\).*saved by SAC.*replay_buffer_class=SequenceReplayBuffer",
+        ),
+        (lambda: {"obs_rms": 1.0}, r"holds a builtins\.dict, not a sequence replay buffer"),
+        (
+            lambda: sequence_buffer(DictSequenceReplayBuffer, spaces.Dict({"state": OBS_SPACE})),
+            r"it is a DictSequenceReplayBuffer but the model uses replay_buffer_class=SequenceReplayBuffer.*"
+            r"Build the model with replay_buffer_class=DictSequenceReplayBuffer\.\n"
+            r"- it stores observations of Dict\('state': Box.*model's observation space is Box",
+        ),
+        (
+            lambda: sequence_buffer(SubclassedSequenceReplayBuffer),
+            r"it is a SubclassedSequenceReplayBuffer but the model uses replay_buffer_class=SequenceReplayBuffer.*"
+            r"replay_buffer_class=SubclassedSequenceReplayBuffer",
+        ),
+        (
+            lambda: sequence_buffer(horizon=5),
+            r"saved with horizon=5 but the model uses horizon=3.*Build the model with horizon=5",
+        ),
+        (
+            lambda: sequence_buffer(observation_space=OTHER_OBS_SPACE),
+            f"stores observations of {re.escape(str(OTHER_OBS_SPACE))} but the model's observation space is "
+            f"{re.escape(str(OBS_SPACE))}.*collected on",
+        ),
+        (
+            lambda: sequence_buffer(action_space=OTHER_ACTION_SPACE),
+            f"stores actions of {re.escape(str(OTHER_ACTION_SPACE))} but the model's action space is "
+            f"{re.escape(str(ACTION_SPACE))}.*collected on",
+        ),
+        (
+            lambda: sequence_buffer(n_envs=2),
+            r"has n_envs=2 env columns but the model has n_envs=1.*VecEnv of 2 environments",
+        ),
+    ],
+    ids=["sb3-replay-buffer", "not-a-buffer", "dict-buffer", "subclass", "horizon", "obs-shape", "action-dim", "n-envs"],
+)
+def test_incompatible_buffer_is_refused_before_anything_changes(small_model, tmp_path, saved, message):
+    path = tmp_path / "other.pkl"
+    save_to_pkl(path, saved())
+    buffer = small_model.replay_buffer
+    state = buffer_state(buffer)
+    with pytest.raises(ValueError, match=message) as error:
+        small_model.load_replay_buffer(path)
+    assert str(error.value).startswith(f"Cannot load the replay buffer from {path}:\n- it ")
+    assert str(error.value).endswith(".\nThe model's replay buffer was left unchanged.")
+    assert small_model.replay_buffer is buffer
+    np.testing.assert_equal(buffer_state(buffer), state)
+
+
+def test_parent_class_buffer_is_refused(pendulum, tmp_path):
+    model = TDMPC2("MlpPolicy", pendulum, replay_buffer_class=SubclassedSequenceReplayBuffer, **small_kwargs())
+    buffer = model.replay_buffer
+    save_to_pkl(tmp_path / "base.pkl", sequence_buffer())
+    with pytest.raises(ValueError, match=r"is a SequenceReplayBuffer but the model uses .*=SubclassedSequenceReplayBuffer"):
+        model.load_replay_buffer(tmp_path / "base.pkl")
+    assert model.replay_buffer is buffer
+
+
+def test_compatible_buffer_of_another_size_is_loaded(small_model, tmp_path):
+    """The refusals above come from the one differing setting: the same buffer with the model's settings loads."""
+    saved = sequence_buffer(random_action_std=0.5)
+    saved.add(np.ones((1, 3)), np.ones((1, 3)), np.zeros((1, 1)), np.ones(1), [False], [{}])
+    save_to_pkl(tmp_path / "buffer.pkl", saved)
+    small_model.load_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = small_model.replay_buffer
+    assert type(loaded) is SequenceReplayBuffer and loaded.buffer_size == 100 and loaded.random_action_std == 0.5
+    np.testing.assert_array_equal(loaded.observations[0], np.ones((1, 3)))
+    assert loaded.dones[0, 0] == loaded.timeouts[0, 0] == 1.0  # truncate_last_traj=True

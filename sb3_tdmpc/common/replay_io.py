@@ -1,10 +1,11 @@
 """
-Atomic saves of models and sequence replay buffers.
+Atomic saves of models and sequence replay buffers, and checked replay buffer loads.
 
 Stable-Baselines3 writes ``model.save(path)`` and ``model.save_replay_buffer(path)`` straight into the final file,
 so an interrupt or a crash during a (long) write leaves a truncated file where the last good checkpoint was.
 Here the same SB3 serialization writes into a temporary file of the same folder, which replaces the final file
-only once it is complete and on disk.
+only once it is complete and on disk. ``load_replay_buffer`` also checks that the saved buffer fits the model
+before it replaces the model's buffer.
 """
 
 import contextlib
@@ -14,6 +15,16 @@ import pathlib
 import secrets
 import warnings
 from collections.abc import Iterable, Iterator
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.save_util import load_from_pkl
+
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+
+SEQUENCE_BUFFER_CLASSES = (SequenceReplayBuffer, DictSequenceReplayBuffer)
 
 
 def resolve_save_path(path: str | pathlib.Path, suffix: str, verbose: int = 0) -> pathlib.Path:
@@ -95,13 +106,79 @@ def atomic_save_target(
     _fsync_directory(final_path.parent)
 
 
+def replay_buffer_incompatibilities(
+    buffer: Any,
+    buffer_class: type | None,
+    horizon: int,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    n_envs: int,
+) -> list[str]:
+    """
+    Why a loaded replay buffer cannot replace a model's buffer, each reason naming both values and the fix.
+
+    :param buffer: The unpickled object
+    :param buffer_class: The model's ``replay_buffer_class``
+    :param horizon: The model's horizon
+    :param observation_space: The model's observation space
+    :param action_space: The model's action space
+    :param n_envs: The model's number of environments
+    :return: One sentence per incompatibility (empty when the buffer can be used)
+    """
+    if not isinstance(buffer, SEQUENCE_BUFFER_CLASSES):
+        return [
+            f"it holds a {type(buffer).__module__}.{type(buffer).__qualname__}, not a sequence replay buffer "
+            "(SequenceReplayBuffer or DictSequenceReplayBuffer): a buffer of single transitions (e.g. saved by SAC) "
+            "has no window bookkeeping or planner statistics. Collect a new buffer with this model, or with SB3 and "
+            "replay_buffer_class=SequenceReplayBuffer"
+        ]
+    problems = []
+    class_name = getattr(buffer_class, "__qualname__", buffer_class)
+    if type(buffer) is not buffer_class:
+        problems.append(
+            f"it is a {type(buffer).__qualname__} but the model uses replay_buffer_class={class_name} "
+            f"(another class stores or samples differently). Build the model with "
+            f"replay_buffer_class={type(buffer).__qualname__}"
+        )
+    if buffer.horizon != horizon:
+        problems.append(
+            f"it was saved with horizon={buffer.horizon} but the model uses horizon={horizon} "
+            f"(its window bookkeeping is for windows of {buffer.horizon} transitions). "
+            f"Build the model with horizon={buffer.horizon}"
+        )
+    if buffer.observation_space != observation_space:
+        problems.append(
+            f"it stores observations of {buffer.observation_space} but the model's observation space is "
+            f"{observation_space}. Load it into a model of the environment it was collected on"
+        )
+    if buffer.action_space != action_space:
+        problems.append(
+            f"it stores actions of {buffer.action_space} but the model's action space is {action_space}. "
+            "Load it into a model of the environment it was collected on"
+        )
+    if buffer.n_envs != n_envs:
+        problems.append(
+            f"it has n_envs={buffer.n_envs} env columns but the model has n_envs={n_envs}. "
+            f"Give the model a VecEnv of {buffer.n_envs} environments"
+        )
+    return problems
+
+
 class ReplayIOMixin:
     """
-    Atomic ``save`` / ``save_replay_buffer`` for the algorithms that use a sequence replay buffer; list it before
-    ``OffPolicyAlgorithm`` in the bases. ``CheckpointCallback`` calls these methods, so its checkpoints are atomic too.
+    Atomic ``save`` / ``save_replay_buffer`` and a checked ``load_replay_buffer`` for the algorithms that use a
+    sequence replay buffer; list it before ``OffPolicyAlgorithm`` in the bases. ``CheckpointCallback`` calls these
+    methods, so its checkpoints are atomic too.
     """
 
-    # Attribute provided by the algorithm
+    # Attributes provided by the algorithm
+    replay_buffer: ReplayBuffer | None
+    replay_buffer_class: type[ReplayBuffer] | None
+    horizon: int
+    observation_space: spaces.Space
+    action_space: spaces.Space
+    n_envs: int
+    device: th.device
     verbose: int
 
     def save(
@@ -131,3 +208,36 @@ class ReplayIOMixin:
         """
         with atomic_save_target(path, "pkl", self.verbose) as target:
             super().save_replay_buffer(target)  # type: ignore[misc]
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Load a replay buffer from a pickle file, after checking that it fits the model; otherwise raise a
+        ``ValueError`` and leave the model's replay buffer unchanged.
+
+        The saved buffer must be an instance of exactly the model's ``replay_buffer_class`` (not a subclass or a
+        parent class of it, which may store or sample differently), with the model's ``horizon``, observation space,
+        action space (compared as SB3 compares an env's spaces with a loaded model's) and ``n_envs``. Its
+        ``buffer_size``, ``handle_timeout_termination`` and ``random_action_std`` are kept, as SB3 keeps those of a
+        loaded buffer.
+
+        :param path: Path to the pickled replay buffer (``.pkl`` is tried when the path does not exist).
+        :param truncate_last_traj: If ``True``, the last stored transition of every env is taken as an episode end
+            (a time-limit end unless it terminated), so that transitions collected next never form a window with it.
+            If ``False``, the next transitions are assumed to continue the same episodes.
+        """
+        buffer = load_from_pkl(path, self.verbose)
+        problems = replay_buffer_incompatibilities(
+            buffer, self.replay_buffer_class, self.horizon, self.observation_space, self.action_space, self.n_envs
+        )
+        if problems:
+            raise ValueError(
+                f"Cannot load the replay buffer from {path}:\n"
+                + "".join(f"- {problem}.\n" for problem in problems)
+                + "The model's replay buffer was left unchanged."
+            )
+        # What SB3's load_replay_buffer does for such a buffer (its other steps are for pre-2.1 and HER buffers);
+        # calling it would unpickle the file a second time.
+        buffer.device = self.device
+        if truncate_last_traj:
+            buffer.truncate_last_episodes()
+        self.replay_buffer = buffer
