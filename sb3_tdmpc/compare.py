@@ -5,12 +5,16 @@ Each (algorithm, seed) is one ``python -m sb3_tdmpc.train`` run with the same ``
 ``--n-eval-envs``, seeds and log folder, so the runs land in the zoo's usual ``<folder>/<algo>/<env>_<id>/``
 folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) receives:
 
-- ``learning_curves.png``: mean eval return (or success rate) and its 95% confidence band per algorithm,
+- ``learning_curves.png``: mean eval return (or success rate) and its band per algorithm,
   x = environment (agent) steps, with the published TD-MPC2 and SAC curves on the same axes when the task
   is in the paper's results;
-- ``results.md``: a markdown table of mean +- 95% CI at fixed steps;
+- ``results.md``: a markdown table of mean [band] at fixed steps;
 - ``results.pkl``: the curves in the format of the zoo's ``all_plots -o`` output, so the zoo's
   ``plot_from_file`` reads it (``python -m rl_zoo3.cli plot_from_file -i results.pkl``).
+
+The band is the 95% Student-t confidence interval of the mean over runs, clipped at each evaluation to the lowest
+and highest run: with 2-3 seeds the interval alone reaches far beyond the runs (t = 12.7 for 2 runs) and would
+show returns no run reached.
 
 Example::
 
@@ -47,6 +51,7 @@ PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3
 # Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
 ENV_HYPERPARAMS = ("env_wrapper", "vec_env_wrapper", "normalize", "frame_stack", "env_kwargs", "n_envs")
 CONFIDENCE = 0.95
+BAND_DESCRIPTION = f"{CONFIDENCE:.0%} Student-t confidence interval of the mean, clipped to the lowest and highest run"
 MAX_TABLE_COLUMNS = 5
 
 
@@ -223,19 +228,22 @@ def load_paper_curves(folder: Path, algo: str, task: str, metric: str) -> Curves
     return Curves(label, by_seed.columns.to_numpy(), by_seed.to_numpy())
 
 
-def confidence_interval(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+def confidence_band(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    Mean over runs and the half-width of its Student-t confidence interval (0 with a single run).
+    Mean over runs and its Student-t confidence interval, clipped to the lowest and highest run. With 2-3 runs the
+    interval of the mean reaches far past every run (t = 12.7 for 2 runs), and an unclipped band would show returns
+    that no run reached.
 
     :param scores: shape (n_runs, n_points)
-    :return: mean and half-width, shape (n_points,) each
+    :return: mean, lower and upper edge of the band, shape (n_points,) each (all equal with a single run)
     """
     n_runs = scores.shape[0]
     mean = scores.mean(axis=0)
     if n_runs < 2:
-        return mean, np.zeros_like(mean)
+        return mean, mean, mean
     t_quantile = stats.t.ppf((1 + confidence) / 2, df=n_runs - 1)
-    return mean, t_quantile * scores.std(axis=0, ddof=1) / np.sqrt(n_runs)
+    half_width = t_quantile * scores.std(axis=0, ddof=1) / np.sqrt(n_runs)
+    return mean, np.maximum(mean - half_width, scores.min(axis=0)), np.minimum(mean + half_width, scores.max(axis=0))
 
 
 def values_at(curves: Curves, steps: np.ndarray) -> np.ndarray:
@@ -265,9 +273,9 @@ def plot_curves(curves: list[Curves], paper: list[Curves], path: Path, title: st
     ax = figure.subplots()
     max_step = max(curve.timesteps[-1] for curve in curves)
     for curve, style in [(curve, "-") for curve in curves] + [(clip_to(curve, max_step), "--") for curve in paper]:
-        mean, half_width = confidence_interval(curve.scores)
+        mean, lower, upper = confidence_band(curve.scores)
         (line,) = ax.plot(curve.timesteps, mean, style, linewidth=2, label=f"{curve.label} (n={len(curve.scores)})")
-        ax.fill_between(curve.timesteps, mean - half_width, mean + half_width, color=line.get_color(), alpha=0.2)
+        ax.fill_between(curve.timesteps, lower, upper, color=line.get_color(), alpha=0.2)
     ax.set(title=title, xlabel="Environment steps", ylabel=ylabel)
     ax.grid(alpha=0.3)
     ax.legend()
@@ -275,11 +283,11 @@ def plot_curves(curves: list[Curves], paper: list[Curves], path: Path, title: st
 
 
 def format_cell(values: np.ndarray, decimals: int) -> str:
-    """:return: ``mean ± half-width`` over the runs of one column, or ``n/a``"""
+    """:return: ``mean [lower, upper]`` (see ``confidence_band``) over the runs of one column, or ``n/a``"""
     if np.isnan(values).any():
         return "n/a"
-    mean, half_width = confidence_interval(values[:, None])
-    return f"{mean[0]:.{decimals}f} ± {half_width[0]:.{decimals}f}"
+    mean, lower, upper = (edge[0] for edge in confidence_band(values[:, None]))
+    return f"{mean:.{decimals}f} [{lower:.{decimals}f}, {upper:.{decimals}f}]"
 
 
 def table_steps(curves: list[Curves], requested: list[int] | None) -> np.ndarray:
@@ -368,7 +376,7 @@ def write_report(
     lines = [
         f"# {' vs '.join(args.algos)} on {args.env}",
         "",
-        f"{ylabel} of the evaluations, mean ± half-width of the {CONFIDENCE:.0%} Student-t confidence interval over runs.",
+        f"{ylabel} of the evaluations: mean over runs [{BAND_DESCRIPTION}].",
         f"Evaluation: every {args.eval_freq} steps, {args.eval_episodes} episodes, {args.n_eval_envs} eval env(s).",
         "",
         results_table(curves, paper, steps, decimals=2 if metric == "success" else 1).strip(),

@@ -7,6 +7,7 @@ import importlib.util
 import inspect
 import os
 import pickle
+import re
 import shlex
 import subprocess
 import sys
@@ -267,7 +268,9 @@ def check_compare_output(tmp_path: Path, result: subprocess.CompletedProcess, al
     cells = [[cell.strip() for cell in row.split("|")[1:-1]] for row in rows]
     assert cells[0] == ["Algorithm", "Runs", "100", "200"]
     assert [row[0] for row in cells[2:]][: len(algos)] == algos
-    assert all(" ± " in cell for row in cells[2:] for cell in row[2:])
+    # mean [lower, upper]: the band is clipped to the runs, so it is not symmetric in general
+    bands = [[float(number) for number in re.findall(r"-?\d+\.\d+", cell)] for row in cells[2:] for cell in row[2:]]
+    assert all(len(band) == 3 and band[1] <= band[0] <= band[2] for band in bands)
     if PAPER_RESULTS.is_dir():
         assert {"TD-MPC2 (paper)", "SAC (paper)"} <= {row[0] for row in cells[2:]}
     return output
