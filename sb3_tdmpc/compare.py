@@ -5,7 +5,7 @@ Each (algorithm, seed) is one ``python -m sb3_tdmpc.train`` run with the same ``
 ``--n-eval-envs``, seeds and log folder, so the runs land in the zoo's usual ``<folder>/<algo>/<env>_<id>/``
 folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) receives:
 
-- ``learning_curves.png``: mean eval return (or success rate) and its band per algorithm,
+- ``learning_curves.png``: mean eval return (or success rate), its band and each run (thin) per algorithm,
   x = environment (agent) steps, with the published TD-MPC2 and SAC curves on the same axes when the task
   is in the paper's results;
 - ``results.md``: a markdown table of mean [band] at fixed steps;
@@ -27,6 +27,7 @@ import pickle
 import shlex
 import subprocess
 import sys
+import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -267,19 +268,28 @@ def clip_to(curves: Curves, max_step: float) -> Curves:
     return Curves(curves.label, steps, values_at(curves, steps))
 
 
-def plot_curves(curves: list[Curves], paper: list[Curves], path: Path, title: str, ylabel: str) -> None:
-    """Draw mean and confidence band of each algorithm (ours solid, the published ones dashed) into ``path``."""
+def draw_curves(curves: list[Curves], paper: list[Curves], title: str, ylabel: str) -> Figure:
+    """
+    Draw each algorithm's runs (thin), their mean and its band (see ``confidence_band``); ours solid, the published
+    ones dashed. Every evaluation gets a marker, so that a curve with a single evaluation is still visible.
+
+    :return: the figure, not yet saved
+    """
     figure = Figure(figsize=(7, 4.5), layout="constrained")
     ax = figure.subplots()
     max_step = max(curve.timesteps[-1] for curve in curves)
     for curve, style in [(curve, "-") for curve in curves] + [(clip_to(curve, max_step), "--") for curve in paper]:
         mean, lower, upper = confidence_band(curve.scores)
-        (line,) = ax.plot(curve.timesteps, mean, style, linewidth=2, label=f"{curve.label} (n={len(curve.scores)})")
-        ax.fill_between(curve.timesteps, lower, upper, color=line.get_color(), alpha=0.2)
+        label = f"{curve.label} (n={len(curve.scores)})"
+        (line,) = ax.plot(curve.timesteps, mean, style, marker="o", markersize=4, linewidth=2, label=label)
+        color = line.get_color()
+        ax.plot(curve.timesteps, curve.scores.T, style, marker="o", markersize=2, linewidth=0.8, color=color, alpha=0.35)
+        ax.fill_between(curve.timesteps, lower, upper, color=color, alpha=0.2)
     ax.set(title=title, xlabel="Environment steps", ylabel=ylabel)
     ax.grid(alpha=0.3)
-    ax.legend()
-    figure.savefig(path, dpi=120)
+    caption = textwrap.fill(f"Thick: mean, thin: each run, band: {BAND_DESCRIPTION}.", width=50)
+    ax.legend(title=caption, title_fontsize="small", fontsize="small")
+    return figure
 
 
 def format_cell(values: np.ndarray, decimals: int) -> str:
@@ -370,7 +380,7 @@ def write_report(
     ylabel = "Success rate" if metric == "success" else "Episode return"
     output.mkdir(parents=True, exist_ok=True)
     png_path, table_path = output / "learning_curves.png", output / "results.md"
-    plot_curves(curves, paper, png_path, args.env, ylabel)
+    draw_curves(curves, paper, args.env, ylabel).savefig(png_path, dpi=120)
 
     steps = table_steps(curves, args.table_steps)
     lines = [

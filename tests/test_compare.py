@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sb3_tdmpc.compare import confidence_band, format_cell
+from sb3_tdmpc.compare import Curves, confidence_band, draw_curves, format_cell
 
 
 def test_band_stays_within_the_runs():
@@ -37,3 +37,19 @@ def test_band_within_min_max_for_random_runs(n_runs: int):
     mean, lower, upper = confidence_band(scores)
     assert np.all(scores.min(axis=0) <= lower) and np.all(lower <= mean)
     assert np.all(mean <= upper) and np.all(upper <= scores.max(axis=0))
+
+
+def test_plot_marks_a_single_evaluation_and_draws_each_run():
+    one_eval = Curves("sac", np.array([1000]), np.array([[-300.0], [-500.0]]))
+    three_scores = np.array([[-900.0, -200.0, -150.0], [-1100.0, -400.0, -160.0]])
+    three_evals = Curves("tdmpc2", np.array([1000, 2000, 3000]), three_scores)
+    ax = draw_curves([one_eval, three_evals], [], "Pendulum-v1", "Episode return").axes[0]
+    lines = ax.get_lines()
+    assert [line.get_label() for line in lines if not line.get_label().startswith("_")] == ["sac (n=2)", "tdmpc2 (n=2)"]
+    # a line through one point draws nothing: only its marker shows it
+    assert all(line.get_marker() not in ("None", "", " ", None) for line in lines)
+    one_eval_lines = [line for line in lines if len(line.get_xdata()) == 1]
+    assert sorted(float(line.get_ydata()[0]) for line in one_eval_lines) == [-500.0, -400.0, -300.0]  # 2 runs and mean
+    unlabelled = [line for line in lines if line.get_label().startswith("_")]
+    assert [line.get_ydata().tolist() for line in unlabelled if len(line.get_xdata()) == 3] == three_scores.tolist()
+    assert "clipped to the lowest and highest run" in " ".join(ax.get_legend().get_title().get_text().split())
