@@ -8,7 +8,8 @@ folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) recei
 - ``learning_curves.png``: mean eval return (or success rate), its band and each run (thin) per algorithm,
   x = environment (agent) steps, with the published TD-MPC2 and SAC curves on the same axes when the task
   is in the paper's results;
-- ``results.md``: a markdown table of mean [band] at fixed steps;
+- ``results.md``: a markdown table of mean [band] at fixed steps, and the runs with their seed, training steps and
+  evaluation settings as saved in their folders (``args.yml``, ``config.yml``, ``evaluations.npz``);
 - ``results.pkl``: the curves in the format of the zoo's ``all_plots -o`` output, so the zoo's
   ``plot_from_file`` reads it (``python -m rl_zoo3.cli plot_from_file -i results.pkl``).
 
@@ -31,6 +32,7 @@ import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -51,6 +53,8 @@ PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3
 
 # Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
 ENV_HYPERPARAMS = ("env_wrapper", "vec_env_wrapper", "normalize", "frame_stack", "env_kwargs", "n_envs")
+# Saved settings of a run that decide what its curve measures; they must agree too, and results.md reports them.
+EVAL_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "n_eval_envs")
 CONFIDENCE = 0.95
 BAND_DESCRIPTION = f"{CONFIDENCE:.0%} Student-t confidence interval of the mean, clipped to the lowest and highest run"
 MAX_TABLE_COLUMNS = 5
@@ -321,18 +325,56 @@ def results_table(curves: list[Curves], paper: list[Curves], steps: np.ndarray, 
     return writer.dumps()
 
 
+def saved_yaml(run: Path, name: str) -> dict[str, Any]:
+    """:return: the ``<env>/<name>`` file (``args.yml`` or ``config.yml``) the zoo saved into a run folder, {} if none"""
+    path = next(run.glob(f"*/{name}"), None)
+    return {} if path is None else dict(yaml.load(path.read_text(), Loader=yaml.UnsafeLoader))
+
+
+def differences(settings: list[dict[str, Any]], keys: tuple[str, ...]) -> list[str]:
+    """:return: ``key: value vs value`` for each of ``keys`` whose value is not the same in all ``settings``"""
+    values = {key: sorted({repr(setting.get(key)) for setting in settings}) for key in keys}
+    return [f"{key}: {' vs '.join(found)}" for key, found in values.items() if len(found) > 1]
+
+
 def environment_differences(runs: dict[str, list[Path]]) -> list[str]:
     """:return: the env-related hyperparameters (wrappers, normalization...) that differ between runs"""
-    seen: dict[str, set[str]] = {key: set() for key in ENV_HYPERPARAMS}
-    for run_dirs in runs.values():
-        for path in run_dirs:
-            config_file = next(path.glob("*/config.yml"), None)
-            if config_file is None:
-                continue
-            config = dict(yaml.load(config_file.read_text(), Loader=yaml.UnsafeLoader))
-            for key in ENV_HYPERPARAMS:
-                seen[key].add(repr(config.get(key)))
-    return [f"{key}: {' vs '.join(sorted(values))}" for key, values in seen.items() if len(values) > 1]
+    configs = [config for run_dirs in runs.values() for path in run_dirs if (config := saved_yaml(path, "config.yml"))]
+    return differences(configs, ENV_HYPERPARAMS)
+
+
+def run_settings(path: Path) -> dict[str, Any]:
+    """
+    The settings a run was trained and evaluated with, as the zoo saved them into its folder: with ``--plot-only``
+    the command line at hand need not be the one that trained the runs.
+
+    :param path: zoo run folder
+    :return: ``seed`` and the ``EVAL_SETTINGS`` (from ``args.yml``, the training steps from ``config.yml`` when
+        ``-n`` was not given; None when not saved), ``n_evaluations`` and ``last_evaluation`` (from ``evaluations.npz``)
+    """
+    args, config = saved_yaml(path, "args.yml"), saved_yaml(path, "config.yml")
+    n_timesteps = args.get("n_timesteps", -1)
+    if n_timesteps <= 0:
+        n_timesteps = config.get("n_timesteps")
+    with np.load(path / "evaluations.npz") as log:
+        timesteps = log["timesteps"]
+    return {
+        "seed": args.get("seed"),
+        "n_timesteps": None if n_timesteps is None else int(n_timesteps),
+        "eval_freq": args.get("eval_freq"),
+        "eval_episodes": args.get("eval_episodes"),
+        "n_eval_envs": args.get("n_eval_envs"),
+        "n_evaluations": len(timesteps),
+        "last_evaluation": int(timesteps[-1]),
+    }
+
+
+def describe_settings(settings: dict[str, Any]) -> str:
+    """:return: the ``EVAL_SETTINGS`` of ``run_settings`` in words"""
+    return (
+        f"every {settings['eval_freq']} steps, {settings['eval_episodes']} episodes, {settings['n_eval_envs']} eval env(s), "
+        f"{settings['n_timesteps']} training steps"
+    )
 
 
 def zoo_results(curves_by_algo: dict[str, Curves], env_name: str, folder_label: str) -> dict:
@@ -382,23 +424,37 @@ def write_report(
     png_path, table_path = output / "learning_curves.png", output / "results.md"
     draw_curves(curves, paper, args.env, ylabel).savefig(png_path, dpi=120)
 
+    settings_by_algo = {algo: [run_settings(path) for path in paths] for algo, paths in runs.items()}
+    all_settings = [settings for algo_settings in settings_by_algo.values() for settings in algo_settings]
+    eval_differences = differences(all_settings, EVAL_SETTINGS)
+    if eval_differences:
+        print("WARNING: the runs were not evaluated alike:", "; ".join(eval_differences))
+        evaluation = "**The runs used different evaluation settings:** " + "; ".join(eval_differences) + " (runs below)."
+    else:
+        evaluation = f"Evaluation: {describe_settings(all_settings[0])}."
+
     steps = table_steps(curves, args.table_steps)
     lines = [
         f"# {' vs '.join(args.algos)} on {args.env}",
         "",
         f"{ylabel} of the evaluations: mean over runs [{BAND_DESCRIPTION}].",
-        f"Evaluation: every {args.eval_freq} steps, {args.eval_episodes} episodes, {args.n_eval_envs} eval env(s).",
+        evaluation,
         "",
         results_table(curves, paper, steps, decimals=2 if metric == "success" else 1).strip(),
         "",
     ]
     if paper:
         lines += [f"Published curves: `{paper_dir}/<algo>/{task}.csv` (linearly interpolated between their evaluations).", ""]
-    differences = environment_differences(runs)
-    if differences:
-        print("WARNING: the algorithms did not see the same environment:", "; ".join(differences))
-        lines += ["**The runs used different environment settings:** " + "; ".join(differences), ""]
-    lines += ["Runs:", "", *[f"- {algo}: " + ", ".join(f"`{path}`" for path in paths) for algo, paths in runs.items()], ""]
+    env_differences = environment_differences(runs)
+    if env_differences:
+        print("WARNING: the algorithms did not see the same environment:", "; ".join(env_differences))
+        lines += ["**The runs used different environment settings:** " + "; ".join(env_differences), ""]
+    lines += ["Runs (their settings as saved in `<run>/<env>/args.yml`, `config.yml` and `evaluations.npz`):", ""]
+    for algo, paths in runs.items():
+        for path, settings in zip(paths, settings_by_algo[algo], strict=True):
+            evaluations = f"{settings['n_evaluations']} evaluations up to step {settings['last_evaluation']}"
+            lines.append(f"- {algo} `{path}`: seed {settings['seed']}, {describe_settings(settings)}; {evaluations}")
+    lines.append("")
     table_path.write_text("\n".join(lines))
 
     with open(output / "results.pkl", "wb") as file:

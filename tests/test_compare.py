@@ -1,9 +1,48 @@
 """``sb3_tdmpc.compare`` on hand-made run folders (no training): the band, the plot and results.md."""
 
+from collections import OrderedDict
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 
-from sb3_tdmpc.compare import Curves, confidence_band, draw_curves, format_cell
+from sb3_tdmpc.compare import Curves, confidence_band, draw_curves, format_cell, main
+
+ENV_ID = "Pendulum-v1"
+
+
+def write_zoo_run(
+    log_folder: Path,
+    algo: str,
+    run_id: int,
+    returns: list[float],
+    seed: int,
+    eval_freq: int = 1000,
+    eval_episodes: int = 3,
+    n_eval_envs: int = 2,
+    n_timesteps: int = -1,
+) -> Path:
+    """
+    Write a run folder as the zoo does (``exp_manager._save_config`` and SB3's ``EvalCallback``): one evaluation
+    every ``eval_freq`` steps, all episodes of an evaluation returning ``returns[i]``, the yml's budget 3000 steps.
+    """
+    run = log_folder / algo / f"{ENV_ID}_{run_id}"
+    (run / ENV_ID).mkdir(parents=True)
+    results = np.repeat(np.array(returns)[:, None], eval_episodes, axis=1)
+    timesteps = eval_freq * np.arange(1, len(returns) + 1)
+    np.savez(run / "evaluations", timesteps=timesteps, results=results, ep_lengths=np.full(results.shape, 200))
+    args = {"algo": algo, "env": ENV_ID, "eval_episodes": eval_episodes, "eval_freq": eval_freq, "log_folder": "logs"}
+    args |= {"n_eval_envs": n_eval_envs, "n_timesteps": n_timesteps, "seed": seed}
+    with open(run / ENV_ID / "args.yml", "w") as file:
+        yaml.dump(OrderedDict(sorted(args.items())), file)
+    with open(run / ENV_ID / "config.yml", "w") as file:
+        yaml.dump(OrderedDict([("n_timesteps", 3000.0), ("policy", "MlpPolicy")]), file)
+    return run
+
+
+def read_results(output: Path) -> str:
+    return (output / "results.md").read_text()
 
 
 def test_band_stays_within_the_runs():
@@ -53,3 +92,42 @@ def test_plot_marks_a_single_evaluation_and_draws_each_run():
     unlabelled = [line for line in lines if line.get_label().startswith("_")]
     assert [line.get_ydata().tolist() for line in unlabelled if len(line.get_xdata()) == 3] == three_scores.tolist()
     assert "clipped to the lowest and highest run" in " ".join(ax.get_legend().get_title().get_text().split())
+
+
+def test_plot_only_reports_the_settings_saved_in_the_runs(tmp_path: Path, capsys):
+    logs = tmp_path / "logs"
+    for run_id, seed in ((1, 7), (2, 8)):
+        write_zoo_run(logs, "sac", run_id, [-1500.0, -800.0, -200.0 - run_id], seed=seed, n_timesteps=2500)
+    write_zoo_run(logs, "tdmpc2", 1, [-1400.0, -150.0, -160.0], seed=9, n_timesteps=2500)
+    # The command line's settings (defaults: every 25000 steps, 5 episodes, 1 env; 3 seeds) are not the runs' ones.
+    main(["--algos", "sac", "tdmpc2", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 2500 training steps." in results
+    assert "25000" not in results and "5 episodes" not in results
+    assert "different evaluation settings" not in results and "WARNING" not in capsys.readouterr().out
+    for algo, run_id, seed in (("sac", 1, 7), ("sac", 2, 8), ("tdmpc2", 1, 9)):
+        run_line = next(line for line in results.splitlines() if f"{algo}/{ENV_ID}_{run_id}`" in line)
+        assert run_line.startswith(f"- {algo} ")
+        settings = "every 1000 steps, 3 episodes, 2 eval env(s), 2500 training steps; 3 evaluations up to step 3000"
+        assert run_line.endswith(f": seed {seed}, {settings}")
+
+
+def test_training_steps_default_to_the_yml_budget(tmp_path: Path):
+    write_zoo_run(tmp_path / "logs", "sac", 1, [-1500.0], seed=0)  # no -n: args.yml holds n_timesteps -1
+    main(["--algos", "sac", "--env", ENV_ID, "-f", str(tmp_path / "logs"), "--plot-only", "-o", str(tmp_path / "out")])
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 3000 training steps." in read_results(tmp_path / "out")
+
+
+def test_plot_only_says_when_the_runs_were_evaluated_differently(tmp_path: Path, capsys):
+    logs = tmp_path / "logs"
+    write_zoo_run(logs, "sac", 1, [-1500.0, -800.0], seed=0, eval_episodes=3)
+    write_zoo_run(logs, "sac", 2, [-1400.0, -700.0], seed=1, eval_episodes=5)
+    write_zoo_run(logs, "tdmpc2", 1, [-1400.0, -150.0], seed=0, n_eval_envs=1)
+    main(["--algos", "sac", "tdmpc2", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    assert "**The runs used different evaluation settings:** eval_episodes: 3 vs 5; n_eval_envs: 1 vs 2" in results
+    assert "WARNING: the runs were not evaluated alike: eval_episodes: 3 vs 5; n_eval_envs: 1 vs 2" in capsys.readouterr().out
+    assert "Evaluation: every" not in results
+    run_lines = [line for line in results.splitlines() if line.startswith("- ")]
+    assert [line.split(", ")[2] for line in run_lines] == ["3 episodes", "5 episodes", "3 episodes"]
+    assert [line.split(", ")[3] for line in run_lines] == ["2 eval env(s)", "2 eval env(s)", "1 eval env(s)"]
