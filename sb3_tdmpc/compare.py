@@ -48,7 +48,8 @@ from sb3_tdmpc.envs import paper_task_name
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
 PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
 # Published curves of the official TD-MPC2 and SAC runs (MIT licence, Hansen et al.), shipped with the package.
-PAPER_RESULTS_DEFAULT = Path(__file__).parent / "data" / "paper_results"
+PACKAGE_DIR = Path(__file__).parent
+PAPER_RESULTS_DEFAULT = PACKAGE_DIR / "data" / "paper_results"
 PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3": "DreamerV3"}
 
 # Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
@@ -206,6 +207,14 @@ def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
         if not np.array_equal(steps[:n_evals], timesteps[0][:n_evals]):
             raise ValueError(f"The {label} runs were evaluated at different steps: {run_dirs}")
     return Curves(label, timesteps[0][:n_evals], np.stack([score[:n_evals] for score in scores]))
+
+
+def portable_path(path: Path, base: Path) -> str:
+    """
+    :return: ``path`` from the last folder of ``base`` on (``logs/sac/Pendulum-v1_1`` for ``base=/home/me/logs``):
+        the files compare writes are shared, and must not carry the absolute paths of this machine
+    """
+    return (Path(base.name) / path.relative_to(base)).as_posix()
 
 
 def paper_results_dir(args: argparse.Namespace) -> Path | None:
@@ -418,6 +427,8 @@ def write_report(
     paper_dir = paper_results_dir(args)
     if task is not None and paper_dir is not None:
         paper = [c for algo in args.paper_algos if (c := load_paper_curves(paper_dir, algo, task, metric)) is not None]
+        shipped = paper_dir.resolve() == PAPER_RESULTS_DEFAULT.resolve()
+        paper_source = portable_path(PAPER_RESULTS_DEFAULT, PACKAGE_DIR) if shipped else paper_dir.name
 
     ylabel = "Success rate" if metric == "success" else "Episode return"
     output.mkdir(parents=True, exist_ok=True)
@@ -444,21 +455,24 @@ def write_report(
         "",
     ]
     if paper:
-        lines += [f"Published curves: `{paper_dir}/<algo>/{task}.csv` (linearly interpolated between their evaluations).", ""]
+        source = f"`{paper_source}/<algo>/{task}.csv`"
+        lines += [f"Published curves: {source} (linearly interpolated between their evaluations).", ""]
     env_differences = environment_differences(runs)
     if env_differences:
         print("WARNING: the algorithms did not see the same environment:", "; ".join(env_differences))
         lines += ["**The runs used different environment settings:** " + "; ".join(env_differences), ""]
-    lines += ["Runs (their settings as saved in `<run>/<env>/args.yml`, `config.yml` and `evaluations.npz`):", ""]
+    log_folder = Path(args.log_folder)
+    lines += [f"Runs in the log folder `{log_folder.name}`, with their settings as saved in the run folders:", ""]
     for algo, paths in runs.items():
         for path, settings in zip(paths, settings_by_algo[algo], strict=True):
             evaluations = f"{settings['n_evaluations']} evaluations up to step {settings['last_evaluation']}"
-            lines.append(f"- {algo} `{path}`: seed {settings['seed']}, {describe_settings(settings)}; {evaluations}")
+            run = portable_path(path, log_folder)
+            lines.append(f"- {algo} `{run}`: seed {settings['seed']}, {describe_settings(settings)}; {evaluations}")
     lines.append("")
     table_path.write_text("\n".join(lines))
 
     with open(output / "results.pkl", "wb") as file:
-        pickle.dump(zoo_results(curves_by_algo, env_name, Path(args.log_folder).name), file)
+        pickle.dump(zoo_results(curves_by_algo, env_name, log_folder.name), file)
     return png_path, table_path
 
 

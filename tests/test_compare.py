@@ -22,22 +22,23 @@ def write_zoo_run(
     eval_episodes: int = 3,
     n_eval_envs: int = 2,
     n_timesteps: int = -1,
+    env_name: str = ENV_ID,
 ) -> Path:
     """
     Write a run folder as the zoo does (``exp_manager._save_config`` and SB3's ``EvalCallback``): one evaluation
-    every ``eval_freq`` steps, all episodes of an evaluation returning ``returns[i]``, the yml's budget 3000 steps.
+    every ``eval_freq`` steps, all episodes of an evaluation returning ``returns[i]``, the yml's budget 5000 steps.
     """
-    run = log_folder / algo / f"{ENV_ID}_{run_id}"
-    (run / ENV_ID).mkdir(parents=True)
+    run = log_folder / algo / f"{env_name}_{run_id}"
+    (run / env_name).mkdir(parents=True)
     results = np.repeat(np.array(returns)[:, None], eval_episodes, axis=1)
     timesteps = eval_freq * np.arange(1, len(returns) + 1)
     np.savez(run / "evaluations", timesteps=timesteps, results=results, ep_lengths=np.full(results.shape, 200))
     args = {"algo": algo, "env": ENV_ID, "eval_episodes": eval_episodes, "eval_freq": eval_freq, "log_folder": "logs"}
     args |= {"n_eval_envs": n_eval_envs, "n_timesteps": n_timesteps, "seed": seed}
-    with open(run / ENV_ID / "args.yml", "w") as file:
+    with open(run / env_name / "args.yml", "w") as file:
         yaml.dump(OrderedDict(sorted(args.items())), file)
-    with open(run / ENV_ID / "config.yml", "w") as file:
-        yaml.dump(OrderedDict([("n_timesteps", 3000.0), ("policy", "MlpPolicy")]), file)
+    with open(run / env_name / "config.yml", "w") as file:
+        yaml.dump(OrderedDict([("n_timesteps", 5000.0), ("policy", "MlpPolicy")]), file)
     return run
 
 
@@ -97,25 +98,25 @@ def test_plot_marks_a_single_evaluation_and_draws_each_run():
 def test_plot_only_reports_the_settings_saved_in_the_runs(tmp_path: Path, capsys):
     logs = tmp_path / "logs"
     for run_id, seed in ((1, 7), (2, 8)):
-        write_zoo_run(logs, "sac", run_id, [-1500.0, -800.0, -200.0 - run_id], seed=seed, n_timesteps=2500)
-    write_zoo_run(logs, "tdmpc2", 1, [-1400.0, -150.0, -160.0], seed=9, n_timesteps=2500)
+        write_zoo_run(logs, "sac", run_id, [-1500.0, -800.0, -200.0 - run_id], seed=seed, n_timesteps=3000)
+    write_zoo_run(logs, "tdmpc2", 1, [-1400.0, -150.0, -160.0], seed=9, n_timesteps=3000)
     # The command line's settings (defaults: every 25000 steps, 5 episodes, 1 env; 3 seeds) are not the runs' ones.
     main(["--algos", "sac", "tdmpc2", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
     results = read_results(tmp_path / "out")
-    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 2500 training steps." in results
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 3000 training steps." in results
     assert "25000" not in results and "5 episodes" not in results
     assert "different evaluation settings" not in results and "WARNING" not in capsys.readouterr().out
     for algo, run_id, seed in (("sac", 1, 7), ("sac", 2, 8), ("tdmpc2", 1, 9)):
         run_line = next(line for line in results.splitlines() if f"{algo}/{ENV_ID}_{run_id}`" in line)
         assert run_line.startswith(f"- {algo} ")
-        settings = "every 1000 steps, 3 episodes, 2 eval env(s), 2500 training steps; 3 evaluations up to step 3000"
+        settings = "every 1000 steps, 3 episodes, 2 eval env(s), 3000 training steps; 3 evaluations up to step 3000"
         assert run_line.endswith(f": seed {seed}, {settings}")
 
 
 def test_training_steps_default_to_the_yml_budget(tmp_path: Path):
     write_zoo_run(tmp_path / "logs", "sac", 1, [-1500.0], seed=0)  # no -n: args.yml holds n_timesteps -1
     main(["--algos", "sac", "--env", ENV_ID, "-f", str(tmp_path / "logs"), "--plot-only", "-o", str(tmp_path / "out")])
-    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 3000 training steps." in read_results(tmp_path / "out")
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 5000 training steps." in read_results(tmp_path / "out")
 
 
 def test_plot_only_says_when_the_runs_were_evaluated_differently(tmp_path: Path, capsys):
@@ -131,3 +132,26 @@ def test_plot_only_says_when_the_runs_were_evaluated_differently(tmp_path: Path,
     run_lines = [line for line in results.splitlines() if line.startswith("- ")]
     assert [line.split(", ")[2] for line in run_lines] == ["3 episodes", "5 episodes", "3 episodes"]
     assert [line.split(", ")[3] for line in run_lines] == ["2 eval env(s)", "2 eval env(s)", "1 eval env(s)"]
+
+
+@pytest.mark.parametrize("own_paper_results", [False, True])
+def test_written_files_hold_no_absolute_path(tmp_path: Path, own_paper_results: bool):
+    logs = tmp_path / "bench" / "logs"
+    env_name = "dmc-cartpole-swingup-v0"  # a task of the published results, so results.md names their folder
+    for run_id in (1, 2):
+        write_zoo_run(logs, "sac", run_id, [100.0, 200.0 + run_id], seed=run_id, env_name=env_name)
+    compare = ["--algos", "sac", "--env", "dmc/cartpole-swingup-v0", "-f", str(logs), "--plot-only", "--seeds", "2"]
+    if own_paper_results:
+        (tmp_path / "published" / "sac").mkdir(parents=True)
+        (tmp_path / "published" / "sac" / "cartpole-swingup.csv").write_text("step,reward,seed\n0,1.0,1\n1000,300.0,1\n")
+        compare += ["--paper-results", str(tmp_path / "published")]
+    main([*compare, "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    paper_folder = "published" if own_paper_results else "sb3_tdmpc/data/paper_results"
+    assert f"Published curves: `{paper_folder}/<algo>/cartpole-swingup.csv`" in results
+    assert f"- sac `logs/sac/{env_name}_1`: seed 1" in results and f"- sac `logs/sac/{env_name}_2`: seed 2" in results
+    for written in ("results.md", "results.pkl", "learning_curves.png"):
+        content = (tmp_path / "out" / written).read_bytes()
+        for absolute in (str(tmp_path), str(Path(__file__).parents[1])):
+            assert absolute.encode() not in content, f"{written} holds {absolute}"
+    assert not any(word.strip("`").startswith("/") for word in results.split())
