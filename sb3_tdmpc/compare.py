@@ -211,10 +211,11 @@ def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
 
 def portable_path(path: Path, base: Path) -> str:
     """
-    :return: ``path`` from the last folder of ``base`` on (``logs/sac/Pendulum-v1_1`` for ``base=/home/me/logs``):
-        the files compare writes are shared, and must not carry the absolute paths of this machine
+    :return: ``path`` from the last folder of ``base`` on (``logs/sac/Pendulum-v1_1`` for ``base=/home/me/logs``;
+        resolved, so that ``base="."`` is named too): the files compare writes are shared, and must not carry the
+        absolute paths of this machine
     """
-    return (Path(base.name) / path.relative_to(base)).as_posix()
+    return (Path(base.resolve().name) / path.relative_to(base)).as_posix()
 
 
 def paper_results_dir(args: argparse.Namespace) -> Path | None:
@@ -462,7 +463,7 @@ def write_report(
         print("WARNING: the algorithms did not see the same environment:", "; ".join(env_differences))
         lines += ["**The runs used different environment settings:** " + "; ".join(env_differences), ""]
     log_folder = Path(args.log_folder)
-    lines += [f"Runs in the log folder `{log_folder.name}`, with their settings as saved in the run folders:", ""]
+    lines += [f"Runs in the log folder `{log_folder.resolve().name}`, with their settings as saved in their folders:", ""]
     for algo, paths in runs.items():
         for path, settings in zip(paths, settings_by_algo[algo], strict=True):
             evaluations = f"{settings['n_evaluations']} evaluations up to step {settings['last_evaluation']}"

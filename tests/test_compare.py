@@ -155,3 +155,11 @@ def test_written_files_hold_no_absolute_path(tmp_path: Path, own_paper_results: 
         for absolute in (str(tmp_path), str(Path(__file__).parents[1])):
             assert absolute.encode() not in content, f"{written} holds {absolute}"
     assert not any(word.strip("`").startswith("/") for word in results.split())
+
+
+def test_run_folders_of_the_current_folder_are_named(tmp_path: Path, monkeypatch):
+    write_zoo_run(tmp_path / "bench", "sac", 1, [-1500.0], seed=0)
+    monkeypatch.chdir(tmp_path / "bench")
+    main(["--algos", "sac", "--env", ENV_ID, "-f", ".", "--plot-only", "-o", "out"])
+    results = read_results(tmp_path / "bench" / "out")
+    assert f"- sac `bench/sac/{ENV_ID}_1`: seed 0" in results and "Runs in the log folder `bench`" in results
