@@ -5,12 +5,17 @@ Each (algorithm, seed) is one ``python -m sb3_tdmpc.train`` run with the same ``
 ``--n-eval-envs``, seeds and log folder, so the runs land in the zoo's usual ``<folder>/<algo>/<env>_<id>/``
 folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) receives:
 
-- ``learning_curves.png``: mean eval return (or success rate) and its 95% confidence band per algorithm,
+- ``learning_curves.png``: mean eval return (or success rate), its band and each run (thin) per algorithm,
   x = environment (agent) steps, with the published TD-MPC2 and SAC curves on the same axes when the task
   is in the paper's results;
-- ``results.md``: a markdown table of mean +- 95% CI at fixed steps;
+- ``results.md``: a markdown table of mean [band] at fixed steps, and the runs with their seed, training steps and
+  evaluation settings as saved in their folders (``args.yml``, ``config.yml``, ``evaluations.npz``);
 - ``results.pkl``: the curves in the format of the zoo's ``all_plots -o`` output, so the zoo's
   ``plot_from_file`` reads it (``python -m rl_zoo3.cli plot_from_file -i results.pkl``).
+
+The band is the 95% Student-t confidence interval of the mean over runs, clipped at each evaluation to the lowest
+and highest run: with 2-3 seeds the interval alone reaches far beyond the runs (t = 12.7 for 2 runs) and would
+show returns no run reached.
 
 Example::
 
@@ -23,9 +28,11 @@ import pickle
 import shlex
 import subprocess
 import sys
+import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -41,12 +48,16 @@ from sb3_tdmpc.envs import paper_task_name
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
 PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
 # Published curves of the official TD-MPC2 and SAC runs (MIT licence, Hansen et al.), shipped with the package.
-PAPER_RESULTS_DEFAULT = Path(__file__).parent / "data" / "paper_results"
+PACKAGE_DIR = Path(__file__).parent
+PAPER_RESULTS_DEFAULT = PACKAGE_DIR / "data" / "paper_results"
 PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3": "DreamerV3"}
 
 # Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
 ENV_HYPERPARAMS = ("env_wrapper", "vec_env_wrapper", "normalize", "frame_stack", "env_kwargs", "n_envs")
+# Saved settings of a run that decide what its curve measures; they must agree too, and results.md reports them.
+EVAL_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "n_eval_envs")
 CONFIDENCE = 0.95
+BAND_DESCRIPTION = f"{CONFIDENCE:.0%} Student-t confidence interval of the mean, clipped to the lowest and highest run"
 MAX_TABLE_COLUMNS = 5
 
 
@@ -198,6 +209,15 @@ def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
     return Curves(label, timesteps[0][:n_evals], np.stack([score[:n_evals] for score in scores]))
 
 
+def portable_path(path: Path, base: Path) -> str:
+    """
+    :return: ``path`` from the last folder of ``base`` on (``logs/sac/Pendulum-v1_1`` for ``base=/home/me/logs``;
+        resolved, so that ``base="."`` is named too): the files compare writes are shared, and must not carry the
+        absolute paths of this machine
+    """
+    return (Path(base.resolve().name) / path.relative_to(base)).as_posix()
+
+
 def paper_results_dir(args: argparse.Namespace) -> Path | None:
     """:return: the folder of published curves, if there is one"""
     for candidate in (args.paper_results, os.environ.get(PAPER_RESULTS_ENV_VAR), PAPER_RESULTS_DEFAULT):
@@ -223,19 +243,22 @@ def load_paper_curves(folder: Path, algo: str, task: str, metric: str) -> Curves
     return Curves(label, by_seed.columns.to_numpy(), by_seed.to_numpy())
 
 
-def confidence_interval(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+def confidence_band(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    Mean over runs and the half-width of its Student-t confidence interval (0 with a single run).
+    Mean over runs and its Student-t confidence interval, clipped to the lowest and highest run. With 2-3 runs the
+    interval of the mean reaches far past every run (t = 12.7 for 2 runs), and an unclipped band would show returns
+    that no run reached.
 
     :param scores: shape (n_runs, n_points)
-    :return: mean and half-width, shape (n_points,) each
+    :return: mean, lower and upper edge of the band, shape (n_points,) each (all equal with a single run)
     """
     n_runs = scores.shape[0]
     mean = scores.mean(axis=0)
     if n_runs < 2:
-        return mean, np.zeros_like(mean)
+        return mean, mean, mean
     t_quantile = stats.t.ppf((1 + confidence) / 2, df=n_runs - 1)
-    return mean, t_quantile * scores.std(axis=0, ddof=1) / np.sqrt(n_runs)
+    half_width = t_quantile * scores.std(axis=0, ddof=1) / np.sqrt(n_runs)
+    return mean, np.maximum(mean - half_width, scores.min(axis=0)), np.minimum(mean + half_width, scores.max(axis=0))
 
 
 def values_at(curves: Curves, steps: np.ndarray) -> np.ndarray:
@@ -259,27 +282,36 @@ def clip_to(curves: Curves, max_step: float) -> Curves:
     return Curves(curves.label, steps, values_at(curves, steps))
 
 
-def plot_curves(curves: list[Curves], paper: list[Curves], path: Path, title: str, ylabel: str) -> None:
-    """Draw mean and confidence band of each algorithm (ours solid, the published ones dashed) into ``path``."""
+def draw_curves(curves: list[Curves], paper: list[Curves], title: str, ylabel: str) -> Figure:
+    """
+    Draw each algorithm's runs (thin), their mean and its band (see ``confidence_band``); ours solid, the published
+    ones dashed. Every evaluation gets a marker, so that a curve with a single evaluation is still visible.
+
+    :return: the figure, not yet saved
+    """
     figure = Figure(figsize=(7, 4.5), layout="constrained")
     ax = figure.subplots()
     max_step = max(curve.timesteps[-1] for curve in curves)
     for curve, style in [(curve, "-") for curve in curves] + [(clip_to(curve, max_step), "--") for curve in paper]:
-        mean, half_width = confidence_interval(curve.scores)
-        (line,) = ax.plot(curve.timesteps, mean, style, linewidth=2, label=f"{curve.label} (n={len(curve.scores)})")
-        ax.fill_between(curve.timesteps, mean - half_width, mean + half_width, color=line.get_color(), alpha=0.2)
+        mean, lower, upper = confidence_band(curve.scores)
+        label = f"{curve.label} (n={len(curve.scores)})"
+        (line,) = ax.plot(curve.timesteps, mean, style, marker="o", markersize=4, linewidth=2, label=label)
+        color = line.get_color()
+        ax.plot(curve.timesteps, curve.scores.T, style, marker="o", markersize=2, linewidth=0.8, color=color, alpha=0.35)
+        ax.fill_between(curve.timesteps, lower, upper, color=color, alpha=0.2)
     ax.set(title=title, xlabel="Environment steps", ylabel=ylabel)
     ax.grid(alpha=0.3)
-    ax.legend()
-    figure.savefig(path, dpi=120)
+    caption = textwrap.fill(f"Thick: mean, thin: each run, band: {BAND_DESCRIPTION}.", width=50)
+    ax.legend(title=caption, title_fontsize="small", fontsize="small")
+    return figure
 
 
 def format_cell(values: np.ndarray, decimals: int) -> str:
-    """:return: ``mean ± half-width`` over the runs of one column, or ``n/a``"""
+    """:return: ``mean [lower, upper]`` (see ``confidence_band``) over the runs of one column, or ``n/a``"""
     if np.isnan(values).any():
         return "n/a"
-    mean, half_width = confidence_interval(values[:, None])
-    return f"{mean[0]:.{decimals}f} ± {half_width[0]:.{decimals}f}"
+    mean, lower, upper = (edge[0] for edge in confidence_band(values[:, None]))
+    return f"{mean:.{decimals}f} [{lower:.{decimals}f}, {upper:.{decimals}f}]"
 
 
 def table_steps(curves: list[Curves], requested: list[int] | None) -> np.ndarray:
@@ -303,18 +335,56 @@ def results_table(curves: list[Curves], paper: list[Curves], steps: np.ndarray, 
     return writer.dumps()
 
 
+def saved_yaml(run: Path, name: str) -> dict[str, Any]:
+    """:return: the ``<env>/<name>`` file (``args.yml`` or ``config.yml``) the zoo saved into a run folder, {} if none"""
+    path = next(run.glob(f"*/{name}"), None)
+    return {} if path is None else dict(yaml.load(path.read_text(), Loader=yaml.UnsafeLoader))
+
+
+def differences(settings: list[dict[str, Any]], keys: tuple[str, ...]) -> list[str]:
+    """:return: ``key: value vs value`` for each of ``keys`` whose value is not the same in all ``settings``"""
+    values = {key: sorted({repr(setting.get(key)) for setting in settings}) for key in keys}
+    return [f"{key}: {' vs '.join(found)}" for key, found in values.items() if len(found) > 1]
+
+
 def environment_differences(runs: dict[str, list[Path]]) -> list[str]:
     """:return: the env-related hyperparameters (wrappers, normalization...) that differ between runs"""
-    seen: dict[str, set[str]] = {key: set() for key in ENV_HYPERPARAMS}
-    for run_dirs in runs.values():
-        for path in run_dirs:
-            config_file = next(path.glob("*/config.yml"), None)
-            if config_file is None:
-                continue
-            config = dict(yaml.load(config_file.read_text(), Loader=yaml.UnsafeLoader))
-            for key in ENV_HYPERPARAMS:
-                seen[key].add(repr(config.get(key)))
-    return [f"{key}: {' vs '.join(sorted(values))}" for key, values in seen.items() if len(values) > 1]
+    configs = [config for run_dirs in runs.values() for path in run_dirs if (config := saved_yaml(path, "config.yml"))]
+    return differences(configs, ENV_HYPERPARAMS)
+
+
+def run_settings(path: Path) -> dict[str, Any]:
+    """
+    The settings a run was trained and evaluated with, as the zoo saved them into its folder: with ``--plot-only``
+    the command line at hand need not be the one that trained the runs.
+
+    :param path: zoo run folder
+    :return: ``seed`` and the ``EVAL_SETTINGS`` (from ``args.yml``, the training steps from ``config.yml`` when
+        ``-n`` was not given; None when not saved), ``n_evaluations`` and ``last_evaluation`` (from ``evaluations.npz``)
+    """
+    args, config = saved_yaml(path, "args.yml"), saved_yaml(path, "config.yml")
+    n_timesteps = args.get("n_timesteps", -1)
+    if n_timesteps <= 0:
+        n_timesteps = config.get("n_timesteps")
+    with np.load(path / "evaluations.npz") as log:
+        timesteps = log["timesteps"]
+    return {
+        "seed": args.get("seed"),
+        "n_timesteps": None if n_timesteps is None else int(n_timesteps),
+        "eval_freq": args.get("eval_freq"),
+        "eval_episodes": args.get("eval_episodes"),
+        "n_eval_envs": args.get("n_eval_envs"),
+        "n_evaluations": len(timesteps),
+        "last_evaluation": int(timesteps[-1]),
+    }
+
+
+def describe_settings(settings: dict[str, Any]) -> str:
+    """:return: the ``EVAL_SETTINGS`` of ``run_settings`` in words"""
+    return (
+        f"every {settings['eval_freq']} steps, {settings['eval_episodes']} episodes, {settings['n_eval_envs']} eval env(s), "
+        f"{settings['n_timesteps']} training steps"
+    )
 
 
 def zoo_results(curves_by_algo: dict[str, Curves], env_name: str, folder_label: str) -> dict:
@@ -358,33 +428,52 @@ def write_report(
     paper_dir = paper_results_dir(args)
     if task is not None and paper_dir is not None:
         paper = [c for algo in args.paper_algos if (c := load_paper_curves(paper_dir, algo, task, metric)) is not None]
+        shipped = paper_dir.resolve() == PAPER_RESULTS_DEFAULT.resolve()
+        paper_source = portable_path(PAPER_RESULTS_DEFAULT, PACKAGE_DIR) if shipped else paper_dir.name
 
     ylabel = "Success rate" if metric == "success" else "Episode return"
     output.mkdir(parents=True, exist_ok=True)
     png_path, table_path = output / "learning_curves.png", output / "results.md"
-    plot_curves(curves, paper, png_path, args.env, ylabel)
+    draw_curves(curves, paper, args.env, ylabel).savefig(png_path, dpi=120)
+
+    settings_by_algo = {algo: [run_settings(path) for path in paths] for algo, paths in runs.items()}
+    all_settings = [settings for algo_settings in settings_by_algo.values() for settings in algo_settings]
+    eval_differences = differences(all_settings, EVAL_SETTINGS)
+    if eval_differences:
+        print("WARNING: the runs were not evaluated alike:", "; ".join(eval_differences))
+        evaluation = "**The runs used different evaluation settings:** " + "; ".join(eval_differences) + " (runs below)."
+    else:
+        evaluation = f"Evaluation: {describe_settings(all_settings[0])}."
 
     steps = table_steps(curves, args.table_steps)
     lines = [
         f"# {' vs '.join(args.algos)} on {args.env}",
         "",
-        f"{ylabel} of the evaluations, mean ± half-width of the {CONFIDENCE:.0%} Student-t confidence interval over runs.",
-        f"Evaluation: every {args.eval_freq} steps, {args.eval_episodes} episodes, {args.n_eval_envs} eval env(s).",
+        f"{ylabel} of the evaluations: mean over runs [{BAND_DESCRIPTION}].",
+        evaluation,
         "",
         results_table(curves, paper, steps, decimals=2 if metric == "success" else 1).strip(),
         "",
     ]
     if paper:
-        lines += [f"Published curves: `{paper_dir}/<algo>/{task}.csv` (linearly interpolated between their evaluations).", ""]
-    differences = environment_differences(runs)
-    if differences:
-        print("WARNING: the algorithms did not see the same environment:", "; ".join(differences))
-        lines += ["**The runs used different environment settings:** " + "; ".join(differences), ""]
-    lines += ["Runs:", "", *[f"- {algo}: " + ", ".join(f"`{path}`" for path in paths) for algo, paths in runs.items()], ""]
+        source = f"`{paper_source}/<algo>/{task}.csv`"
+        lines += [f"Published curves: {source} (linearly interpolated between their evaluations).", ""]
+    env_differences = environment_differences(runs)
+    if env_differences:
+        print("WARNING: the algorithms did not see the same environment:", "; ".join(env_differences))
+        lines += ["**The runs used different environment settings:** " + "; ".join(env_differences), ""]
+    log_folder = Path(args.log_folder)
+    lines += [f"Runs in the log folder `{log_folder.resolve().name}`, with their settings as saved in their folders:", ""]
+    for algo, paths in runs.items():
+        for path, settings in zip(paths, settings_by_algo[algo], strict=True):
+            evaluations = f"{settings['n_evaluations']} evaluations up to step {settings['last_evaluation']}"
+            run = portable_path(path, log_folder)
+            lines.append(f"- {algo} `{run}`: seed {settings['seed']}, {describe_settings(settings)}; {evaluations}")
+    lines.append("")
     table_path.write_text("\n".join(lines))
 
     with open(output / "results.pkl", "wb") as file:
-        pickle.dump(zoo_results(curves_by_algo, env_name, Path(args.log_folder).name), file)
+        pickle.dump(zoo_results(curves_by_algo, env_name, log_folder.name), file)
     return png_path, table_path
 
 

@@ -1,0 +1,165 @@
+"""``sb3_tdmpc.compare`` on hand-made run folders (no training): the band, the plot and results.md."""
+
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_tdmpc.compare import Curves, confidence_band, draw_curves, format_cell, main
+
+ENV_ID = "Pendulum-v1"
+
+
+def write_zoo_run(
+    log_folder: Path,
+    algo: str,
+    run_id: int,
+    returns: list[float],
+    seed: int,
+    eval_freq: int = 1000,
+    eval_episodes: int = 3,
+    n_eval_envs: int = 2,
+    n_timesteps: int = -1,
+    env_name: str = ENV_ID,
+) -> Path:
+    """
+    Write a run folder as the zoo does (``exp_manager._save_config`` and SB3's ``EvalCallback``): one evaluation
+    every ``eval_freq`` steps, all episodes of an evaluation returning ``returns[i]``, the yml's budget 5000 steps.
+    """
+    run = log_folder / algo / f"{env_name}_{run_id}"
+    (run / env_name).mkdir(parents=True)
+    results = np.repeat(np.array(returns)[:, None], eval_episodes, axis=1)
+    timesteps = eval_freq * np.arange(1, len(returns) + 1)
+    np.savez(run / "evaluations", timesteps=timesteps, results=results, ep_lengths=np.full(results.shape, 200))
+    args = {"algo": algo, "env": ENV_ID, "eval_episodes": eval_episodes, "eval_freq": eval_freq, "log_folder": "logs"}
+    args |= {"n_eval_envs": n_eval_envs, "n_timesteps": n_timesteps, "seed": seed}
+    with open(run / env_name / "args.yml", "w") as file:
+        yaml.dump(OrderedDict(sorted(args.items())), file)
+    with open(run / env_name / "config.yml", "w") as file:
+        yaml.dump(OrderedDict([("n_timesteps", 5000.0), ("policy", "MlpPolicy")]), file)
+    return run
+
+
+def read_results(output: Path) -> str:
+    return (output / "results.md").read_text()
+
+
+def test_band_stays_within_the_runs():
+    # Two runs far apart: the 95% t-interval of their mean (t = 12.7) would reach about ±1270 around -500.
+    scores = np.array([[-600.0, -1000.0, -10.0], [-400.0, 0.0, -10.0]])
+    mean, lower, upper = confidence_band(scores)
+    np.testing.assert_allclose(mean, [-500.0, -500.0, -10.0])
+    np.testing.assert_allclose(lower, [-600.0, -1000.0, -10.0])
+    np.testing.assert_allclose(upper, [-400.0, 0.0, -10.0])
+    assert format_cell(scores[:, 1], decimals=1) == "-500.0 [-1000.0, 0.0]"
+
+
+def test_band_is_the_t_interval_when_the_runs_reach_beyond_it():
+    scores = np.array([[0.0], [1.0], [1.0], [1.0], [1.0], [1.0], [1.0], [1.0], [1.0], [2.0]])
+    mean, lower, upper = confidence_band(scores)
+    half_width = 2.262 * scores.std(ddof=1) / np.sqrt(10)  # t quantile of 9 degrees of freedom
+    assert lower[0] > 0.0 and upper[0] < 2.0
+    np.testing.assert_allclose([lower[0], mean[0], upper[0]], [1.0 - half_width, 1.0, 1.0 + half_width], rtol=1e-3)
+
+
+def test_band_of_a_single_run_is_the_run():
+    mean, lower, upper = confidence_band(np.array([[3.0, 4.0]]))
+    for edge in (mean, lower, upper):
+        np.testing.assert_array_equal(edge, [3.0, 4.0])
+    assert format_cell(np.array([3.0]), decimals=2) == "3.00 [3.00, 3.00]"
+
+
+@pytest.mark.parametrize("n_runs", [2, 3, 5])
+def test_band_within_min_max_for_random_runs(n_runs: int):
+    scores = np.random.default_rng(n_runs).normal(size=(n_runs, 50)) * 100
+    mean, lower, upper = confidence_band(scores)
+    assert np.all(scores.min(axis=0) <= lower) and np.all(lower <= mean)
+    assert np.all(mean <= upper) and np.all(upper <= scores.max(axis=0))
+
+
+def test_plot_marks_a_single_evaluation_and_draws_each_run():
+    one_eval = Curves("sac", np.array([1000]), np.array([[-300.0], [-500.0]]))
+    three_scores = np.array([[-900.0, -200.0, -150.0], [-1100.0, -400.0, -160.0]])
+    three_evals = Curves("tdmpc2", np.array([1000, 2000, 3000]), three_scores)
+    ax = draw_curves([one_eval, three_evals], [], "Pendulum-v1", "Episode return").axes[0]
+    lines = ax.get_lines()
+    assert [line.get_label() for line in lines if not line.get_label().startswith("_")] == ["sac (n=2)", "tdmpc2 (n=2)"]
+    # a line through one point draws nothing: only its marker shows it
+    assert all(line.get_marker() not in ("None", "", " ", None) for line in lines)
+    one_eval_lines = [line for line in lines if len(line.get_xdata()) == 1]
+    assert sorted(float(line.get_ydata()[0]) for line in one_eval_lines) == [-500.0, -400.0, -300.0]  # 2 runs and mean
+    unlabelled = [line for line in lines if line.get_label().startswith("_")]
+    assert [line.get_ydata().tolist() for line in unlabelled if len(line.get_xdata()) == 3] == three_scores.tolist()
+    assert "clipped to the lowest and highest run" in " ".join(ax.get_legend().get_title().get_text().split())
+
+
+def test_plot_only_reports_the_settings_saved_in_the_runs(tmp_path: Path, capsys):
+    logs = tmp_path / "logs"
+    for run_id, seed in ((1, 7), (2, 8)):
+        write_zoo_run(logs, "sac", run_id, [-1500.0, -800.0, -200.0 - run_id], seed=seed, n_timesteps=3000)
+    write_zoo_run(logs, "tdmpc2", 1, [-1400.0, -150.0, -160.0], seed=9, n_timesteps=3000)
+    # The command line's settings (defaults: every 25000 steps, 5 episodes, 1 env; 3 seeds) are not the runs' ones.
+    main(["--algos", "sac", "tdmpc2", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 3000 training steps." in results
+    assert "25000" not in results and "5 episodes" not in results
+    assert "different evaluation settings" not in results and "WARNING" not in capsys.readouterr().out
+    for algo, run_id, seed in (("sac", 1, 7), ("sac", 2, 8), ("tdmpc2", 1, 9)):
+        run_line = next(line for line in results.splitlines() if f"{algo}/{ENV_ID}_{run_id}`" in line)
+        assert run_line.startswith(f"- {algo} ")
+        settings = "every 1000 steps, 3 episodes, 2 eval env(s), 3000 training steps; 3 evaluations up to step 3000"
+        assert run_line.endswith(f": seed {seed}, {settings}")
+
+
+def test_training_steps_default_to_the_yml_budget(tmp_path: Path):
+    write_zoo_run(tmp_path / "logs", "sac", 1, [-1500.0], seed=0)  # no -n: args.yml holds n_timesteps -1
+    main(["--algos", "sac", "--env", ENV_ID, "-f", str(tmp_path / "logs"), "--plot-only", "-o", str(tmp_path / "out")])
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 5000 training steps." in read_results(tmp_path / "out")
+
+
+def test_plot_only_says_when_the_runs_were_evaluated_differently(tmp_path: Path, capsys):
+    logs = tmp_path / "logs"
+    write_zoo_run(logs, "sac", 1, [-1500.0, -800.0], seed=0, eval_episodes=3)
+    write_zoo_run(logs, "sac", 2, [-1400.0, -700.0], seed=1, eval_episodes=5)
+    write_zoo_run(logs, "tdmpc2", 1, [-1400.0, -150.0], seed=0, n_eval_envs=1)
+    main(["--algos", "sac", "tdmpc2", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    assert "**The runs used different evaluation settings:** eval_episodes: 3 vs 5; n_eval_envs: 1 vs 2" in results
+    assert "WARNING: the runs were not evaluated alike: eval_episodes: 3 vs 5; n_eval_envs: 1 vs 2" in capsys.readouterr().out
+    assert "Evaluation: every" not in results
+    run_lines = [line for line in results.splitlines() if line.startswith("- ")]
+    assert [line.split(", ")[2] for line in run_lines] == ["3 episodes", "5 episodes", "3 episodes"]
+    assert [line.split(", ")[3] for line in run_lines] == ["2 eval env(s)", "2 eval env(s)", "1 eval env(s)"]
+
+
+@pytest.mark.parametrize("own_paper_results", [False, True])
+def test_written_files_hold_no_absolute_path(tmp_path: Path, own_paper_results: bool):
+    logs = tmp_path / "bench" / "logs"
+    env_name = "dmc-cartpole-swingup-v0"  # a task of the published results, so results.md names their folder
+    for run_id in (1, 2):
+        write_zoo_run(logs, "sac", run_id, [100.0, 200.0 + run_id], seed=run_id, env_name=env_name)
+    compare = ["--algos", "sac", "--env", "dmc/cartpole-swingup-v0", "-f", str(logs), "--plot-only", "--seeds", "2"]
+    if own_paper_results:
+        (tmp_path / "published" / "sac").mkdir(parents=True)
+        (tmp_path / "published" / "sac" / "cartpole-swingup.csv").write_text("step,reward,seed\n0,1.0,1\n1000,300.0,1\n")
+        compare += ["--paper-results", str(tmp_path / "published")]
+    main([*compare, "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    paper_folder = "published" if own_paper_results else "sb3_tdmpc/data/paper_results"
+    assert f"Published curves: `{paper_folder}/<algo>/cartpole-swingup.csv`" in results
+    assert f"- sac `logs/sac/{env_name}_1`: seed 1" in results and f"- sac `logs/sac/{env_name}_2`: seed 2" in results
+    for written in ("results.md", "results.pkl", "learning_curves.png"):
+        content = (tmp_path / "out" / written).read_bytes()
+        for absolute in (str(tmp_path), str(Path(__file__).parents[1])):
+            assert absolute.encode() not in content, f"{written} holds {absolute}"
+    assert not any(word.strip("`").startswith("/") for word in results.split())
+
+
+def test_run_folders_of_the_current_folder_are_named(tmp_path: Path, monkeypatch):
+    write_zoo_run(tmp_path / "bench", "sac", 1, [-1500.0], seed=0)
+    monkeypatch.chdir(tmp_path / "bench")
+    main(["--algos", "sac", "--env", ENV_ID, "-f", ".", "--plot-only", "-o", "out"])
+    results = read_results(tmp_path / "bench" / "out")
+    assert f"- sac `bench/sac/{ENV_ID}_1`: seed 0" in results and "Runs in the log folder `bench`" in results
