@@ -4,12 +4,18 @@ the identical zoo pipeline of ``python -m sb3_tdmpc.compare`` (same seeds, evalu
 evaluation return over seeds at every evaluation and writes the curves to JSON, next to compare's PNG and table.
 
     python benchmarks/learning.py --env Pendulum-v1 --seeds 3 --steps 3000 --eval-freq 1000 --jobs 2
+
+With ``--precisions float32 bfloat16``, TDMPC2 is trained once per precision (``-params precision:...``, each into
+``<log-folder>/<precision>``) and the table has one column per precision; the other algorithms are trained once.
+
+    python benchmarks/learning.py --algos tdmpc2 --precisions float32 bfloat16 --steps 4000 --eval-episodes 10
 """
 
 import argparse
 import json
 import os
 import platform
+import shlex
 import time
 from pathlib import Path
 
@@ -27,6 +33,23 @@ def training_time_s(run_dir: Path) -> float:
     """Seconds from the start of a zoo run to its last finished training episode (``t`` column of the monitor file)."""
     monitor = next(run_dir.glob("*monitor.csv"))
     return float(np.loadtxt(monitor, delimiter=",", skiprows=2, usecols=2, ndmin=1)[-1])
+
+
+def with_precision(train_args: str, precision: str) -> str:
+    """
+    ``train_args`` with ``precision`` added to its ``-params`` (the zoo keeps only the last ``-params`` of a command).
+
+    :param train_args: extra train flags of tdmpc2, e.g. ``-params policy_kwargs:dict(model_size=1)``
+    :param precision: "float32", "bfloat16" or "auto"
+    :return: the flags with ``precision:'<precision>'``
+    """
+    tokens = shlex.split(train_args)
+    value = f"precision:{precision!r}"
+    if "-params" in tokens:
+        tokens.insert(tokens.index("-params") + 1, value)
+    else:
+        tokens += ["-params", value]
+    return shlex.join(tokens)
 
 
 def main() -> None:
@@ -47,31 +70,49 @@ def main() -> None:
         metavar=("ALGO", "ARGS"),
         help='extra train flags of one algorithm, e.g. tdmpc2 "-params policy_kwargs:dict(model_size=1)"',
     )
+    parser.add_argument(
+        "--precisions", nargs="+", choices=["float32", "bfloat16", "auto"], help="train tdmpc2 once per precision"
+    )
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
     args = parser.parse_args()
 
-    compare_argv = ["--algos", *args.algos, "--env", args.env, "--seeds", str(args.seeds), "-n", str(args.steps)]
-    compare_argv += ["--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
-    compare_argv += ["--jobs", str(args.jobs), "-f", args.log_folder, "--verbose", "0"]
-    for algo, extra in args.algo_args:
-        compare_argv += ["--algo-args", algo, extra]
-    compare_args = compare.parse_args(compare_argv)
+    # (label, algos, log folder, extra flags per algo) of each group of runs
+    groups = [("", args.algos, args.log_folder, dict(args.algo_args))]
+    if args.precisions and "tdmpc2" in args.algos:
+        others = [algo for algo in args.algos if algo != "tdmpc2"]
+        groups = [("", others, args.log_folder, dict(args.algo_args))] if others else []
+        tdmpc2_args = dict(args.algo_args).get("tdmpc2", "")
+        for precision in args.precisions:
+            extra = dict(args.algo_args) | {"tdmpc2": with_precision(tdmpc2_args, precision)}
+            groups.append((f" {precision}", ["tdmpc2"], f"{args.log_folder}/{precision}", extra))
+
     env_name = EnvironmentName(args.env)
     start = time.time()
-    runs = compare.latest_runs(compare_args, env_name) if args.plot_only else compare.train_all(compare_args, env_name)
+    runs: dict[str, list[Path]] = {}
+    for label, algos, log_folder, algo_args in groups:
+        compare_argv = ["--algos", *algos, "--env", args.env, "--seeds", str(args.seeds), "-n", str(args.steps)]
+        compare_argv += ["--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
+        compare_argv += ["--jobs", str(args.jobs), "-f", log_folder, "--verbose", "0"]
+        for algo, extra in algo_args.items():
+            compare_argv += ["--algo-args", algo, extra]
+        compare_args = compare.parse_args(compare_argv)
+        group_runs = (
+            compare.latest_runs(compare_args, env_name) if args.plot_only else compare.train_all(compare_args, env_name)
+        )
+        runs |= {f"{algo}{label}": paths for algo, paths in group_runs.items()}
     wall_time_s = time.time() - start
     compare_folder = f"{args.log_folder}/compare"
     report_dir = Path(compare_folder) / f"{env_name}_{get_latest_run_id(compare_folder, env_name) + 1}"
     png_path, table_path = compare.write_report(compare_args, runs, env_name, report_dir)
 
-    curves = {algo: compare.load_curves(algo, run_dirs, "reward") for algo, run_dirs in runs.items()}
+    curves = {label: compare.load_curves(label, run_dirs, "reward") for label, run_dirs in runs.items()}
     runs_per_algo = ", ".join(f"{algo}: {len(c.scores)} runs" for algo, c in curves.items())
     print(f"\n{args.env}: mean ± std over seeds ({runs_per_algo}) of the eval return", end=" ")
     print(f"({args.eval_episodes} episodes, deterministic)")
     print("| step | " + " | ".join(curves) + " |")
     print("|---" * (len(curves) + 1) + "|")
-    steps = curves[args.algos[0]].timesteps
+    steps = next(iter(curves.values())).timesteps
     for index, step in enumerate(steps):
         cells = [f"{c.scores[:, index].mean():.1f} ± {c.scores[:, index].std():.1f}" for c in curves.values()]
         print(f"| {int(step)} | " + " | ".join(cells) + " |")

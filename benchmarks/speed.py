@@ -1,24 +1,29 @@
 """
-Speed benchmark of TDMPC2 against its FLOP floor, on HalfCheetah-v5 shapes (observation 17, action 6).
+Speed benchmark of TDMPC2 against its FLOP floor, on HalfCheetah-v5 shapes (observation 17, action 6), in float32 and
+bfloat16 side by side.
 
-For each model size (default 1 and 5, default planning and batch settings) and each device (CPU, and CUDA when
-present) it measures, in one run:
+For each model size (default 1 and 5, default planning and batch settings), each precision (default float32 and, where
+the device multiplies bfloat16 natively, bfloat16) and each device (CPU, and CUDA when present) it measures, in one run:
 
 * the median wall time of ``predict`` (1 env and 8 envs), of one gradient update (``train(1)``: replay sampling
   included) and the env steps per second of ``learn`` after the seed phase (plan + env step + update per step);
+  the precisions are measured alternately on the same model (``set_precision``), call by call, so both see the same
+  machine;
 * the matmul FLOPs of each (multiply-adds x 2, counted by ``torch.utils.flop_counter.FlopCounterMode`` on the same
   calls), and the FLOPs the official TD-MPC2 implementation spends on the same work (analytic count: it evaluates
   all Q heads in planning, in the TD target and in the policy loss, and re-rolls every sequence each iteration);
-* this machine's fp32 matmul throughput (best of two 2048^3 GEMMs), measured right before every timed call: on a
-  shared machine or a VM with noisy neighbours the cores' speed moves by tens of percent within a minute, so each
-  time is compared with the throughput next to it.
+* this machine's fp32 and bf16 matmul throughputs (best of two 2048^3 GEMMs each), measured right before every timed
+  call: on a shared machine or a VM with noisy neighbours the cores' speed moves by tens of percent within a minute,
+  so each time is compared with the throughput next to it.
 
-The table gives ``ratio = median of time / (FLOPs / throughput)``, the time over the floor of the FLOPs, for our FLOPs
-and for the official FLOPs, with the load average and the hypervisor steal time of the run. Results also go to JSON
-(default ``benchmarks/results/speed_<device>.json``).
+The table gives, per call, ``ratio = time / (our FLOPs / fp32 throughput)``, ``vs fp32 floor = time / (official FLOPs
+/ fp32 throughput)`` and ``vs bf16 floor = time / (official FLOPs / bf16 throughput)`` (medians over the samples), with
+the load average and the hypervisor steal time of the run. Results also go to JSON (default
+``benchmarks/results/speed_<device>.json``).
 
-    python benchmarks/speed.py                      # sizes 1 and 5, cpu (+ cuda)
+    python benchmarks/speed.py                      # sizes 1 and 5, float32 and bfloat16, cpu (+ cuda)
     python benchmarks/speed.py --sizes 5 --devices cpu --repeats 9 --learn-steps 30
+    python benchmarks/speed.py --precisions float32 # float32 only
     python benchmarks/speed.py --compile            # the compile=True networks (compiled in the warm-up calls)
 """
 
@@ -29,6 +34,7 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -41,6 +47,7 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.precision import DTYPES, native_bfloat16
 
 OBS_DIM, ACTION_DIM = 17, 6
 
@@ -83,54 +90,75 @@ def synchronize(device: th.device) -> None:
 
 class ThroughputProbe:
     """
-    fp32 matmul throughput (FLOP/s) of this machine right now: best of two large square GEMMs. It is measured right
-    before every timed call, because on a shared machine (or a VM with noisy neighbours) the cores' speed changes by
-    tens of percent within a minute; each time is compared with the throughput measured next to it.
+    Matmul throughput (FLOP/s) of this machine right now, per dtype: best of two large square GEMMs. It is measured
+    right before every timed call, because on a shared machine (or a VM with noisy neighbours) the cores' speed changes
+    by tens of percent within a minute; each time is compared with the throughput measured next to it.
     """
 
-    def __init__(self, device: th.device):
+    def __init__(self, device: th.device, dtypes: tuple[th.dtype, ...]):
         self.device = device
         self.n = 2048 if device.type == "cpu" else 8192
-        self.a = th.randn(self.n, self.n, device=device)
-        self.b = th.randn(self.n, self.n, device=device)
+        self.matrices = {dtype: (th.randn(self.n, self.n, device=device).to(dtype),) * 2 for dtype in dtypes}
         self()  # warm-up
 
-    def __call__(self) -> float:
-        best = math.inf
-        for _ in range(2):
-            synchronize(self.device)
-            start = time.perf_counter()
-            th.mm(self.a, self.b)
-            synchronize(self.device)
-            best = min(best, time.perf_counter() - start)
-        return 2 * self.n**3 / best
+    def __call__(self) -> dict[th.dtype, float]:
+        throughputs = {}
+        for dtype, (a, b) in self.matrices.items():
+            best = math.inf
+            for _ in range(2):
+                synchronize(self.device)
+                start = time.perf_counter()
+                th.mm(a, b)
+                synchronize(self.device)
+                best = min(best, time.perf_counter() - start)
+            throughputs[dtype] = 2 * self.n**3 / best
+        return throughputs
 
 
-def measure(fn: Callable[[], Any], probe: ThroughputProbe, repeats: int, warmup: int = 2) -> list[tuple[float, float]]:
-    """``repeats`` pairs (wall time of ``fn`` in seconds, matmul throughput measured just before it)."""
-    for _ in range(warmup):
-        fn()
-    samples = []
+Sample = tuple[float, dict[th.dtype, float]]  # (seconds, GEMM throughput per dtype just before)
+
+
+def measure_alternately(
+    fn: Callable[[], Any],
+    precisions: list[str],
+    set_precision: Callable[[str], None],
+    probe: ThroughputProbe,
+    repeats: int,
+    warmup: int = 2,
+) -> dict[str, list[Sample]]:
+    """``repeats`` timed calls of ``fn`` per precision, the precisions alternating call by call."""
+    for precision in precisions:
+        set_precision(precision)
+        for _ in range(warmup):
+            fn()
+    samples: dict[str, list[Sample]] = {precision: [] for precision in precisions}
     for _ in range(repeats):
-        throughput = probe()
-        start = time.perf_counter()
-        fn()
-        synchronize(probe.device)
-        samples.append((time.perf_counter() - start, throughput))
+        for precision in precisions:
+            set_precision(precision)
+            throughputs = probe()
+            start = time.perf_counter()
+            fn()
+            synchronize(probe.device)
+            samples[precision].append((time.perf_counter() - start, throughputs))
     return samples
 
 
-def summarize(samples: list[tuple[float, float]], flops: int, official_flops: int) -> dict[str, Any]:
-    """Median time and throughput, and the median over the samples of ``time / (FLOPs / throughput)``."""
-    return {
+def summarize(samples: list[Sample], flops: int, official_flops: int) -> dict[str, Any]:
+    """Median time and throughputs, and the medians over the samples of the time over each FLOP floor."""
+    fp32 = [(t, g[th.float32]) for t, g in samples]
+    summary = {
         "median_ms": 1e3 * statistics.median(t for t, _ in samples),
         "samples_ms": [1e3 * t for t, _ in samples],
-        "throughput_gflops": statistics.median(g for _, g in samples) / 1e9,
+        "throughput_gflops": statistics.median(g for _, g in fp32) / 1e9,
         "flops": flops,
         "official_flops": official_flops,
-        "ratio": statistics.median(t * g / flops for t, g in samples),
-        "ratio_vs_official": statistics.median(t * g / official_flops for t, g in samples),
+        "ratio": statistics.median(t * g / flops for t, g in fp32),
+        "ratio_vs_official": statistics.median(t * g / official_flops for t, g in fp32),
     }
+    if th.bfloat16 in samples[0][1]:
+        summary["bf16_throughput_gflops"] = statistics.median(g[th.bfloat16] for _, g in samples) / 1e9
+        summary["ratio_vs_official_bf16"] = statistics.median(t * g[th.bfloat16] / official_flops for t, g in samples)
+    return summary
 
 
 def steal_jiffies() -> int | None:
@@ -183,7 +211,13 @@ def official_flops(model: TDMPC2, n_envs: int) -> dict[str, int]:
 
 
 def benchmark_size(
-    size: int, device: th.device, probe: ThroughputProbe, repeats: int, learn_steps: int, compile: bool = False
+    size: int,
+    device: th.device,
+    probe: ThroughputProbe,
+    precisions: list[str],
+    repeats: int,
+    learn_steps: int,
+    compile: bool = False,
 ) -> dict[str, Any]:
     env, env_name = make_env()
     model = TDMPC2("MlpPolicy", env, policy_kwargs=dict(model_size=size), learning_starts=1000, device=device, seed=0)
@@ -209,27 +243,35 @@ def benchmark_size(
         model.train(gradient_steps=1, batch_size=model.batch_size)
 
     calls["update"] = update
-    # FLOPs are counted on the eager networks (the same math), before any compilation.
+    # FLOPs are counted on the eager float32 networks (the same math in every precision), before any compilation.
     flops = {name: count_flops(fn) for name, fn in calls.items()}
     flops["learn_step"] = count_flops(lambda: model.learn(1, reset_num_timesteps=False, log_interval=None))
     if compile:
         model.compile = True
         model.policy.world_model.compile()
 
+    per_precision: dict[str, dict[str, Any]] = {precision: {} for precision in precisions}
     for name, fn in calls.items():
         n_envs = int(name.split("_")[1]) if name.startswith("predict") else 1
         official_count = n_envs * official["plan"] if name.startswith("predict") else official["update"]
         # compiling happens in the warm-up calls, outside the timings
-        results[name] = summarize(measure(fn, probe, repeats, warmup=4 if compile else 2), flops[name], official_count)
+        samples = measure_alternately(fn, precisions, model.set_precision, probe, repeats, warmup=4 if compile else 2)
+        for precision in precisions:
+            per_precision[precision][name] = summarize(samples[precision], flops[name], official_count)
 
     chunk = max(1, learn_steps // repeats)
 
     def learn_chunk() -> None:
         model.learn(chunk, reset_num_timesteps=False, log_interval=None)
 
-    samples = [(t / chunk, g) for t, g in measure(learn_chunk, probe, max(1, learn_steps // chunk), warmup=1)]
-    results["learn_step"] = summarize(samples, flops["learn_step"], official["plan"] + official["update"])
-    results["learn_step"]["steps_per_s"] = 1e3 / results["learn_step"]["median_ms"]
+    samples = measure_alternately(learn_chunk, precisions, model.set_precision, probe, max(1, learn_steps // chunk), 1)
+    for precision in precisions:
+        row = summarize(
+            [(t / chunk, g) for t, g in samples[precision]], flops["learn_step"], official["plan"] + official["update"]
+        )
+        row["steps_per_s"] = 1e3 / row["median_ms"]
+        per_precision[precision]["learn_step"] = row
+    results["precisions"] = per_precision
     env.close()
     return results
 
@@ -240,32 +282,46 @@ def print_table(report: dict[str, Any]) -> None:
         f"torch {report['torch']}; load average "
         f"{report['load_before']} -> {report['load_after']}; hypervisor steal {report['steal_percent']}% of the run"
     )
-    columns = f"{'time ms':>9} {'GFLOP':>7} {'official GFLOP':>14} {'GFLOP/s':>8} {'ratio':>6} {'ratio vs official':>17}"
-    header = f"{'size':>4} {'what':<14} {columns}"
+    columns = (
+        f"{'time ms':>9} {'GFLOP':>6} {'official':>8} {'fp32 GF/s':>9} {'bf16 GF/s':>9} {'ratio':>6} "
+        f"{'vs fp32 floor':>13} {'vs bf16 floor':>13}"
+    )
+    header = f"{'size':>4} {'precision':<9} {'what':<14} {columns}"
     print(header)
     print("-" * len(header))
     labels = {"predict_1": "predict 1 env", "predict_8": "predict 8 envs", "update": "update", "learn_step": "learn step"}
-    for size, rows in report["sizes"].items():
+    for size, result in report["sizes"].items():
         for name, label in labels.items():
-            row = rows[name]
-            extra = f"  ({row['steps_per_s']:.2f} env steps/s)" if name == "learn_step" else ""
-            gflop, official_gflop = row["flops"] / 1e9, row["official_flops"] / 1e9
-            print(
-                f"{size:>4} {label:<14} {row['median_ms']:>9.1f} {gflop:>7.1f} {official_gflop:>14.1f} "
-                f"{row['throughput_gflops']:>8.0f} {row['ratio']:>6.2f} {row['ratio_vs_official']:>17.2f}{extra}"
-            )
+            for precision, rows in result["precisions"].items():
+                row = rows[name]
+                extra = f"  ({row['steps_per_s']:.2f} env steps/s)" if name == "learn_step" else ""
+                bf16_gflops = f"{row['bf16_throughput_gflops']:>9.0f}" if "bf16_throughput_gflops" in row else f"{'-':>9}"
+                bf16_ratio = f"{row['ratio_vs_official_bf16']:>13.2f}" if "ratio_vs_official_bf16" in row else f"{'-':>13}"
+                print(
+                    f"{size:>4} {precision:<9} {label:<14} {row['median_ms']:>9.1f} {row['flops'] / 1e9:>6.1f} "
+                    f"{row['official_flops'] / 1e9:>8.1f} {row['throughput_gflops']:>9.0f} {bf16_gflops} "
+                    f"{row['ratio']:>6.2f} {row['ratio_vs_official']:>13.2f} {bf16_ratio}{extra}"
+                )
     print(
-        "time: median wall time (learn step: per env step, plan + env + update); FLOPs: matmul multiply-adds x 2 (ours:\n"
-        "FlopCounterMode on the same calls; official: analytic count of the official algorithm, same architecture);\n"
-        "GFLOP/s: fp32 GEMM throughput measured next to each timed call; ratio = median of time / (FLOPs / GFLOP/s)."
+        "time: median wall time (learn step: per env step, plan + env + update); FLOPs: matmul multiply-adds x 2, GFLOP\n"
+        "(ours: FlopCounterMode on the same calls) and official (analytic count of the official algorithm, same\n"
+        "architecture); GF/s: fp32 / bf16 GEMM throughput measured next to each timed call; ratio = median of time / (our\n"
+        "FLOPs / fp32 GF/s); vs fp32 floor / vs bf16 floor = median of time / (official FLOPs / fp32 or bf16 GF/s)."
     )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 5])
-    parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda when available")
-    parser.add_argument("--repeats", type=int, default=7, help="timed calls per measurement (median)")
+    parser.add_argument("--devices", "--device", nargs="+", default=None, help="default: cpu, and cuda when available")
+    parser.add_argument(
+        "--precisions",
+        nargs="+",
+        choices=list(DTYPES),
+        default=None,
+        help="default: float32, and bfloat16 where the device multiplies it natively",
+    )
+    parser.add_argument("--repeats", type=int, default=7, help="timed calls per measurement and precision (median)")
     parser.add_argument("--learn-steps", type=int, default=20, help="timed env steps of learn after the seed phase")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's default)")
     parser.add_argument("--compile", action="store_true", help="time the compile=True networks (torch.compile)")
@@ -280,10 +336,13 @@ def main() -> None:
     devices = args.devices or ["cpu"] + (["cuda"] if th.cuda.is_available() else [])
     for device_name in devices:
         device = th.device(device_name)
+        precisions = args.precisions or ["float32"] + (["bfloat16"] if native_bfloat16(device) else [])
         load_before, steal_before, start = [round(x, 2) for x in os.getloadavg()], steal_jiffies(), time.time()
-        probe = ThroughputProbe(device)
+        probe_dtypes = (th.float32, th.bfloat16) if native_bfloat16(device) else (th.float32,)
+        probe = ThroughputProbe(device, probe_dtypes)
         sizes = {
-            size: benchmark_size(size, device, probe, args.repeats, args.learn_steps, args.compile) for size in args.sizes
+            size: benchmark_size(size, device, probe, precisions, args.repeats, args.learn_steps, args.compile)
+            for size in args.sizes
         }
         steal_after, elapsed = steal_jiffies(), time.time() - start
         steal = None
@@ -298,6 +357,7 @@ def main() -> None:
             "load_before": load_before,
             "load_after": [round(x, 2) for x in os.getloadavg()],
             "steal_percent": steal,
+            "command": "python benchmarks/speed.py " + " ".join(sys.argv[1:]),
             "sizes": sizes,
         }
         print_table(report)

@@ -198,8 +198,9 @@ def matmul_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None, matmu
     """
     if x.dtype == matmul_dtype == weight.dtype:
         return F.linear(x, weight, bias)
-    product = F.linear(x.to(matmul_dtype), cast_weight(weight, matmul_dtype))
-    return product.float() if bias is None else product + bias
+    product = F.linear(x.to(matmul_dtype), cast_weight(weight, matmul_dtype)).float()
+    # conversion, then an in-place float32 add: 2-4x faster on CPU than one type-promoting `product + bias`
+    return product if bias is None else product.add_(bias)
 
 
 class Linear(nn.Linear):
@@ -222,8 +223,8 @@ class Conv2d(nn.Conv2d):
     def forward(self, x: th.Tensor) -> th.Tensor:
         if x.dtype == self.matmul_dtype == self.weight.dtype:
             return super().forward(x)
-        product = self._conv_forward(x.to(self.matmul_dtype), cast_weight(self.weight, self.matmul_dtype), None)
-        return product.float() if self.bias is None else product + self.bias.view(-1, 1, 1)
+        product = self._conv_forward(x.to(self.matmul_dtype), cast_weight(self.weight, self.matmul_dtype), None).float()
+        return product if self.bias is None else product.add_(self.bias.view(-1, 1, 1))
 
 
 def set_matmul_dtype(module: nn.Module, dtype: th.dtype) -> None:
@@ -377,9 +378,10 @@ class EnsembleLinear(nn.Module):
             if isinstance(x, tuple):
                 z, a = (part.to(self.matmul_dtype) for part in x)
                 weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
-                return th.bmm(a.expand(count, *a.shape), weight_a) + bias + th.bmm(z.expand(count, *z.shape), weight_z)
+                product = th.bmm(a.expand(count, *a.shape), weight_a).float().add_(bias)
+                return product.add_(th.bmm(z.expand(count, *z.shape), weight_z))
             x = x.to(self.matmul_dtype)
-            return th.bmm(x.expand(count, *x.shape) if x.dim() == 2 else x, weight) + bias
+            return th.bmm(x.expand(count, *x.shape) if x.dim() == 2 else x, weight).float().add_(bias)
         if isinstance(x, tuple):
             z, a = x
             weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
