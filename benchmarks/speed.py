@@ -223,7 +223,7 @@ def benchmark_size(
     model = TDMPC2("MlpPolicy", env, policy_kwargs=dict(model_size=size), learning_starts=1000, device=device, seed=0)
     # Seed phase (random actions, no update), then skip the one-off burst of `learning_starts` pretraining updates.
     model.learn(model.learning_starts, log_interval=None)
-    model.seed_updates_done = True
+    model.seed_updates_completed = model.learning_starts
     rng = np.random.default_rng(0)
     parameters = sum(p.numel() for p in model.policy.parameters())
     results: dict[str, Any] = {"env": env_name, "model_size": size, "parameters": parameters, "compile": compile}

@@ -28,7 +28,8 @@ import sb3_tdmpc
 from sb3_tdmpc import TDMPC2
 model = TDMPC2("MlpPolicy", gym.make("HalfCheetah-v5"), policy_kwargs=dict(model_size=size), learning_starts=1000, seed=0)
 model.learn(1000, log_interval=None)
-model.seed_updates_done = True  # skip the one-off burst of pretraining updates
+model.seed_updates_done = True  # skip the one-off burst of pretraining updates (trees before 6097ae3)
+model.seed_updates_completed = model.learning_starts  # (later trees)
 obs = np.random.default_rng(0).normal(size=(1, 17)).astype(np.float32)
 a, b = th.randn(2048, 2048), th.randn(2048, 2048)
 out = {"package": sb3_tdmpc.__file__}

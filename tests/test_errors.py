@@ -24,7 +24,8 @@ class DiscreteActionEnv(gym.Env):
 
 
 def test_discrete_action_space():
-    with pytest.raises(ValueError, match=r"Box action spaces.*Discrete"):
+    # SB3's own check (an AssertionError, as for SAC/TD3)
+    with pytest.raises(AssertionError, match=r"only supports.*Box.*Discrete\(3\)"):
         TDMPC2("MlpPolicy", DiscreteActionEnv(), **small_kwargs())
 
 

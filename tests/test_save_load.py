@@ -44,7 +44,7 @@ def test_everything_that_matters_is_restored(trained):
         for key, state in original["state"].items():
             assert th.equal(state["exp_avg"], restored["state"][key]["exp_avg"])
     assert loaded.gamma == model.gamma and loaded.learning_starts == model.learning_starts
-    assert loaded.policy_constraint and loaded.seed_updates_done
+    assert loaded.policy_constraint and loaded.seed_updates_completed == model.learning_starts
     assert loaded.policy.planner_config == model.policy.planner_config
     assert loaded._n_updates == model._n_updates
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
 from stable_baselines3.common.vec_env import VecNormalize
 
 
@@ -87,6 +88,46 @@ def _check_buffer_args(
         )
     if not (math.isfinite(random_action_std) and random_action_std > 0):
         raise ValueError(f"{cls_name}: random_action_std must be finite and > 0, got {random_action_std!r}.")
+
+
+def sequence_buffer_nbytes(
+    buffer_size: int, observation_space: spaces.Space, action_space: spaces.Space, n_envs: int = 1
+) -> int:
+    """
+    Memory of a full sequence replay buffer (SB3's storage, with separate next observations, plus the planner
+    statistics and the window bookkeeping), computed before allocating it. NumPy allocates lazily, so a too large buffer
+    would only fail once it fills up, hours into training.
+
+    :param buffer_size: transitions, all envs together
+    :param observation_space: observation space (Box, Dict, Discrete...; stored in its own dtype)
+    :param action_space: action space
+    :param n_envs: number of envs
+    :return: bytes
+    """
+    rows = max(buffer_size // n_envs, 1) * n_envs
+    obs_spaces = observation_space.spaces.values() if isinstance(observation_space, spaces.Dict) else [observation_space]
+    obs_bytes = sum(int(np.prod(get_obs_shape(space))) * np.dtype(space.dtype).itemsize for space in obs_spaces)  # type: ignore[arg-type]
+    action_dim = get_action_dim(action_space)
+    # observations + next observations; actions (float32), planner means and stds; rewards, dones, timeouts; segments
+    per_transition = 2 * obs_bytes + 3 * 4 * action_dim + 3 * 4 + 4
+    return rows * per_transition
+
+
+def available_memory_bytes() -> int | None:
+    """Memory available to a new allocation (``MemAvailable`` of ``/proc/meminfo``, or psutil), None if unknown."""
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except ImportError:
+        pass
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 def _checked_array(value: Any, shape: tuple[int, ...], name: str, reshape: bool = False) -> np.ndarray:

@@ -1,8 +1,8 @@
 """Observation encoders: the part of TD-MPC2's encoder that depends on the observation space."""
 
-import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim
 from torch import nn
 
 from sb3_tdmpc.common.layers import Conv2d, normed_linear
@@ -28,21 +28,20 @@ class StateEncoder(nn.Module):
     TD-MPC2's state encoder body: ``max(num_enc_layers - 1, 1)`` normed layers of ``enc_dim`` on the flat observation
     (dict observations are flattened and concatenated). The world model adds the SimNorm output block.
 
-    :param observation_space: a Box of vectors, or a Dict of Boxes
+    :param observation_space: a Box of vectors (or Discrete, MultiDiscrete, MultiBinary), or a Dict of them
     :param enc_dim: hidden width
     :param num_enc_layers: encoder depth including the output block
     """
 
     def __init__(self, observation_space: spaces.Box | spaces.Dict, enc_dim: int, num_enc_layers: int):
         super().__init__()
-        if isinstance(observation_space, spaces.Dict):
-            self.flatten_dict: FlattenDict | None = FlattenDict(list(observation_space.spaces.keys()))
-            self.obs_ndim = {key: len(space.shape) for key, space in observation_space.spaces.items()}  # type: ignore[arg-type]
-            in_dim = sum(int(np.prod(space.shape)) for space in observation_space.spaces.values())  # type: ignore[arg-type]
-        else:
-            self.flatten_dict = None
-            self.obs_ndim = {"": len(observation_space.shape)}
-            in_dim = int(np.prod(observation_space.shape))
+        entries = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {"": observation_space}
+        self.flatten_dict: FlattenDict | None = (
+            FlattenDict(list(entries)) if isinstance(observation_space, spaces.Dict) else None
+        )
+        # Dimensions of one preprocessed observation: Box keeps its shape, one-hot encodings are vectors.
+        self.obs_ndim = {key: len(space.shape) if isinstance(space, spaces.Box) else 1 for key, space in entries.items()}
+        in_dim = sum(get_flattened_obs_dim(space) for space in entries.values())
         dims = [in_dim] + [enc_dim] * max(num_enc_layers - 1, 1)
         self.body = nn.Sequential(*[normed_linear(dims[i], dims[i + 1]) for i in range(len(dims) - 1)])
         self.out_dim = enc_dim

@@ -47,6 +47,18 @@ def episode_length(env: VecEnv | None) -> int:
     return DEFAULT_EPISODE_LENGTH
 
 
+def is_gymnasium_mujoco(env: VecEnv | None) -> bool:
+    """
+    Whether the environment is one of Gymnasium's MuJoCo tasks (HalfCheetah, Hopper, InvertedPendulum...), on which
+    the official TD-MPC2 code caps the discount at 0.99 and uses ``rho`` 0.7.
+
+    :param env: the vectorized environment
+    """
+    spec = _first_spec(env) if env is not None else None
+    entry_point = getattr(spec, "entry_point", None)
+    return isinstance(entry_point, str) and entry_point.startswith("gymnasium.envs.mujoco")
+
+
 def env_id(env: VecEnv | None) -> str | None:
     """Registered id of the environment, if any."""
     spec = _first_spec(env) if env is not None else None

@@ -48,6 +48,8 @@ class MPPIConfig:
             )
         if not 1 <= self.num_elites <= self.num_samples:
             raise ValueError(f"num_elites={self.num_elites} must be between 1 and num_samples={self.num_samples}.")
+        if not self.temperature > 0:
+            raise ValueError(f"temperature={self.temperature} must be > 0 (elite weights exp(temperature * (v - v_max))).")
         if not 0 < self.min_std <= self.max_std:
             raise ValueError(f"Need 0 < min_std ({self.min_std}) <= max_std ({self.max_std}).")
 

@@ -73,6 +73,8 @@ class WorldModel(nn.Module):
             raise ValueError(f"latent_dim={latent_dim} must be a multiple of simnorm_dim={simnorm_dim}.")
         if num_bins < 2:
             raise ValueError(f"num_bins={num_bins}: the distributional heads need at least 2 bins.")
+        if not vmin < vmax:
+            raise ValueError(f"vmin={vmin} must be below vmax={vmax} (the range of the bins, in symlog space).")
         self.action_dim = action_dim
         self.latent_dim = latent_dim
         self.num_q = num_q

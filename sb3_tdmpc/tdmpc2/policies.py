@@ -1,9 +1,11 @@
 """TD-MPC2 policies: the world model plus MPPI planning behind SB3's ``predict`` interface."""
 
+import dataclasses
 from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
+import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
@@ -24,13 +26,22 @@ MODEL_SIZES: dict[int, dict[str, int]] = {
 }
 
 
-def _check_observation_space(observation_space: spaces.Space, policy_name: str) -> None:
-    """Raise a clear error for observation spaces the policy cannot encode."""
+# Non-image observation spaces the state encoder takes (Discrete/MultiDiscrete one-hot encoded, as in SB3).
+VECTOR_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
+
+
+def check_observation_space(observation_space: spaces.Space, policy_name: str) -> None:
+    """
+    Raise a clear error for observation spaces the policy cannot encode (called before anything is allocated).
+
+    :param observation_space: the env's observation space
+    :param policy_name: "MlpPolicy", "CnnPolicy" or "MultiInputPolicy"
+    """
     if policy_name == "CnnPolicy":
         if not (isinstance(observation_space, spaces.Box) and is_image_space(observation_space)):
             raise ValueError(
-                f"TDMPC2 'CnnPolicy' needs image observations (uint8 Box of shape (C, H, W) or (H, W, C)), got "
-                f"{observation_space}: use 'MlpPolicy' for vectors."
+                f"TDMPC2 'CnnPolicy' needs image observations (uint8 Box of shape (C, H, W) or (H, W, C) with values in "
+                f"[0, 255]), got {observation_space}: use 'MlpPolicy' for vectors, or convert float images to uint8."
             )
         return
     if policy_name == "MultiInputPolicy":
@@ -39,17 +50,40 @@ def _check_observation_space(observation_space: spaces.Space, policy_name: str) 
                 f"TDMPC2 'MultiInputPolicy' needs a Dict observation space, got {observation_space}: use 'MlpPolicy'."
             )
         for key, space in observation_space.spaces.items():
-            if not isinstance(space, spaces.Box) or is_image_space(space, check_channels=False):
+            if not isinstance(space, VECTOR_SPACES) or is_image_space(space, check_channels=False):
                 raise ValueError(
-                    f"TDMPC2 'MultiInputPolicy' supports Dict observations of non-image Box entries; entry {key!r} is {space}."
+                    f"TDMPC2 'MultiInputPolicy' supports Dict observations of non-image Box, Discrete, MultiDiscrete or "
+                    f"MultiBinary entries; entry {key!r} is {space}."
                 )
         return
     if isinstance(observation_space, spaces.Dict):
         raise ValueError(f"TDMPC2 'MlpPolicy' cannot encode Dict observations ({observation_space}): use 'MultiInputPolicy'.")
-    if not isinstance(observation_space, spaces.Box):
-        raise ValueError(f"TDMPC2 needs Box observations, got {observation_space}.")
+    if not isinstance(observation_space, VECTOR_SPACES):
+        raise ValueError(f"TDMPC2 needs Box, Discrete, MultiDiscrete or MultiBinary observations, got {observation_space}.")
     if is_image_space(observation_space, check_channels=False):
         raise ValueError(f"TDMPC2 'MlpPolicy' got image observations {observation_space}: use 'CnnPolicy'.")
+
+
+def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, normalize_images: bool) -> th.Tensor:
+    """
+    SB3's preprocessing of one observation (``preprocess_obs``) for any number of leading (time, batch) dimensions:
+    Box as float (images scaled to [0, 1]), Discrete and MultiDiscrete one-hot encoded, MultiBinary as float.
+
+    :param obs: (*leading, *stored shape)
+    :param space: its observation space
+    :param leading_dims: number of leading dimensions
+    :param normalize_images: scale uint8 images to [0, 1]
+    :return: (*leading, *shape) for Box, (*leading, features) otherwise
+    """
+    if isinstance(space, spaces.Box):
+        return preprocess_obs(obs, space, normalize_images=normalize_images)  # type: ignore[return-value]
+    flat = obs.reshape(*obs.shape[:leading_dims], -1)
+    if isinstance(space, spaces.Discrete):
+        return F.one_hot(flat.long().squeeze(-1) - int(space.start), num_classes=int(space.n)).float()
+    if isinstance(space, spaces.MultiDiscrete):
+        columns = zip(flat.long().unbind(-1), space.nvec.reshape(-1), space.start.reshape(-1), strict=True)
+        return th.cat([F.one_hot(column - int(start), num_classes=int(n)) for column, n, start in columns], -1).float()
+    return flat.float()
 
 
 class TDMPC2Policy(BasePolicy):
@@ -77,6 +111,8 @@ class TDMPC2Policy(BasePolicy):
     :param enc_lr_scale: learning-rate multiplier of the encoder (set by the algorithm)
     :param precision: "float32" or "bfloat16", the dtype of the matrix products (resolved by the algorithm, see
         :mod:`~sb3_tdmpc.common.precision`)
+    :param planner_config: MPPI settings (an :class:`MPPIConfig` or its dict; the algorithm sets its own), saved with
+        the policy so that ``policy.save()`` / ``TDMPC2Policy.load()`` plan alike
     :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
     :param normalize_images: scale uint8 images to [0, 1] (CnnPolicy)
     :param optimizer_class: optimizer of the world model and of the policy prior
@@ -109,6 +145,7 @@ class TDMPC2Policy(BasePolicy):
         episodic: bool = False,
         enc_lr_scale: float = 0.3,
         precision: str = "float32",
+        planner_config: MPPIConfig | dict[str, Any] | None = None,
         num_channels: int = 32,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -117,7 +154,7 @@ class TDMPC2Policy(BasePolicy):
     ):
         if model_size not in MODEL_SIZES:
             raise ValueError(f"model_size={model_size} is not a published TD-MPC2 size: choose one of {sorted(MODEL_SIZES)}.")
-        _check_observation_space(observation_space, self.policy_name)
+        check_observation_space(observation_space, self.policy_name)
         super().__init__(
             observation_space,
             action_space,
@@ -145,7 +182,9 @@ class TDMPC2Policy(BasePolicy):
         self.enc_lr_scale = enc_lr_scale
         self.num_channels = num_channels
         self.pi_optimizer_kwargs = {"eps": 1e-5} if pi_optimizer_kwargs is None else pi_optimizer_kwargs
-        self.planner_config = MPPIConfig()
+        self.planner_config = (
+            MPPIConfig(**planner_config) if isinstance(planner_config, dict) else planner_config or MPPIConfig()
+        )
         self._build(lr_schedule, precision)
 
     def _build(self, lr_schedule: Schedule, precision: str) -> None:
@@ -229,6 +268,7 @@ class TDMPC2Policy(BasePolicy):
             episodic=self.episodic,
             enc_lr_scale=self.enc_lr_scale,
             precision=self.precision,
+            planner_config=dataclasses.asdict(self.planner_config),
             num_channels=self.num_channels,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
@@ -236,9 +276,19 @@ class TDMPC2Policy(BasePolicy):
         )
         return data
 
-    def preprocess(self, obs: PyTorchObs) -> PyTorchObs:
-        """Observations as float tensors, the way SB3 preprocesses them."""
-        return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)  # type: ignore[return-value]
+    def preprocess(self, obs: PyTorchObs, leading_dims: int = 1) -> PyTorchObs:
+        """
+        Observations as float tensors, the way SB3 preprocesses them (:func:`preprocess_entry`).
+
+        :param obs: observations with ``leading_dims`` leading dimensions (a dict of them for Dict spaces)
+        :param leading_dims: 1 for a batch (n_envs, ...), 2 for the replay windows (H + 1, B, ...)
+        """
+        if isinstance(obs, dict):
+            return {
+                key: preprocess_entry(value, self.observation_space[key], leading_dims, self.normalize_images)
+                for key, value in obs.items()
+            }
+        return preprocess_entry(obs, self.observation_space, leading_dims, self.normalize_images)
 
     def plan(self, obs: PyTorchObs, warm_start_mean: th.Tensor, explore: bool, deterministic: bool = False) -> Plan:
         """
@@ -275,7 +325,13 @@ class TDMPC2Policy(BasePolicy):
                     "pass back the state returned by the previous predict call, or None at the start."
                 )
         if episode_start is not None:
-            warm_start[np.asarray(episode_start, dtype=bool).reshape(-1)] = 0.0
+            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+            if starts.shape[0] != n_envs:
+                raise ValueError(
+                    f"TDMPC2 predict: episode_start has {starts.shape[0]} entries for {n_envs} observation(s): pass one "
+                    "flag per env (e.g. the `dones` of the last VecEnv step), or None."
+                )
+            warm_start[starts] = 0.0
         return th.as_tensor(warm_start, device=self.device)
 
     def predict(  # type: ignore[override]

@@ -1,6 +1,9 @@
 """TD-MPC2 (and its TD-M(PC)^2 policy constraint) as a Stable-Baselines3 off-policy algorithm."""
 
+import io
+import pathlib
 import time
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -8,20 +11,29 @@ import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
-from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.buffers import (
+    DictSequenceReplayBuffer,
+    SequenceReplayBuffer,
+    available_memory_bytes,
+    sequence_buffer_nbytes,
+)
 from sb3_tdmpc.common.distributional import soft_ce
-from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length
+from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length, is_gymnasium_mujoco
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.common.replay_io import ReplayIOMixin
-from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
+from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy, check_observation_space
 
 SelfTDMPC2 = TypeVar("SelfTDMPC2", bound="TDMPC2")
+
+# Settings that may be "auto" (resolved from the env in _setup_model); the user's value is kept as `<name>_setting`.
+AUTO_SETTINGS = ("learning_starts", "gamma", "rho", "episodic", "iterations")
 
 
 class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
@@ -39,11 +51,14 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         "auto" = ``max(1000, 5 * episode_length)``
     :param batch_size: sub-trajectories per update
     :param tau: Polyak coefficient of the target Q heads, also the EMA rate of the Q scale
-    :param gamma: discount; "auto" = ``clip((T/5 - 1) / (T/5), 0.95, 0.995)`` from the episode length T
+    :param gamma: discount; "auto" = ``clip((T/5 - 1) / (T/5), 0.95, 0.995)`` from the episode length T, capped at 0.99
+        on Gymnasium's MuJoCo tasks (as the official code)
     :param train_freq: update the model every ``train_freq`` steps (or ``(n, "episode")``)
     :param gradient_steps: updates per rollout (-1: as many as env steps collected)
-    :param horizon: planning horizon and length of the training sub-trajectories
-    :param rho: temporal weight ``rho^t`` of the losses along the sub-trajectory
+    :param horizon: planning horizon and length of the training sub-trajectories (fixed once the model is built: the
+        replay buffer stores windows of this length)
+    :param rho: temporal weight ``rho^t`` of the losses along the sub-trajectory; "auto" = 0.7 on Gymnasium's MuJoCo
+        tasks (as the official code), 0.5 elsewhere
     :param consistency_coef: weight of the latent consistency loss
     :param reward_coef: weight of the reward loss
     :param value_coef: weight of the value loss
@@ -74,6 +89,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
     :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space)
     :param replay_buffer_kwargs: extra arguments of the replay buffer
+    :param optimize_memory_usage: not supported by the sequence replay buffers (must be False); kept for SB3's signature
     :param policy_kwargs: architecture: ``model_size`` (1, 5, 19, 48, 317) and overrides
         (``latent_dim``, ``mlp_dim``, ``enc_dim``, ``num_enc_layers``, ``num_q``, ``dropout``, ``simnorm_dim``,
         ``num_bins``, ``vmin``, ``vmax``)
@@ -106,7 +122,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
         horizon: int = 3,
-        rho: float = 0.5,
+        rho: float | str = "auto",
         consistency_coef: float = 20.0,
         reward_coef: float = 0.1,
         value_coef: float = 0.1,
@@ -130,6 +146,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -153,6 +170,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             replay_buffer_class=replay_buffer_class,
             # copies: SB3 keeps (and TDMPC2 completes) these dicts, the caller's must not change
             replay_buffer_kwargs=dict(replay_buffer_kwargs or {}),
+            optimize_memory_usage=optimize_memory_usage,
             policy_kwargs=dict(policy_kwargs or {}),
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -161,15 +179,18 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             seed=seed,
             sde_support=False,
             support_multi_env=True,
+            supported_action_spaces=(spaces.Box,),
         )
+        # What the user asked for ("auto" or a value); the values used are resolved from the env in _setup_model.
         self.learning_starts_setting = learning_starts
         self.gamma_setting = gamma
+        self.rho_setting = rho
         self.episodic_setting = episodic
         self.iterations_setting = iterations
+        self.rho = 0.5
         self.episodic = False
         self.iterations = 6
         self.horizon = horizon
-        self.rho = rho
         self.consistency_coef = consistency_coef
         self.reward_coef = reward_coef
         self.value_coef = value_coef
@@ -188,8 +209,10 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         self.constraint_q_scale_threshold = constraint_q_scale_threshold
         self.precision = precision
         self.compile = compile
-        # Burst of `learning_starts` updates at the end of the seed phase (done once per model).
-        self.seed_updates_done = False
+        # Updates done of the burst of `learning_starts` updates at the end of the seed phase (once per model).
+        self.seed_updates_completed = 0
+        self._warned_no_window = False
+        self._progress_bar_callback: ProgressBarCallback | None = None
         self._warm_start_mean: np.ndarray | None = None
         self._last_planner_stats: tuple[np.ndarray, np.ndarray] | None = None
         self._plan_times_ms: list[float] = []
@@ -197,38 +220,75 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             self._setup_model()
 
     def _check_settings(self) -> None:
-        """Clear errors for unsupported spaces and impossible settings."""
-        # SB3 itself refuses Box spaces without finite bounds (TD-MPC2 plans in [-1, 1] and rescales).
+        """Clear errors for unsupported spaces and impossible settings, before anything is built."""
+        # SB3 itself refuses non-Box action spaces and Box spaces without finite bounds when it gets an env.
         if self.action_space is not None and not isinstance(self.action_space, spaces.Box):
             raise ValueError(f"TDMPC2 only supports continuous Box action spaces, got {self.action_space}.")
-        if self.horizon < 1:
-            raise ValueError(f"horizon={self.horizon} must be >= 1.")
-        if not 0 < self.rho <= 1:
-            raise ValueError(f"rho={self.rho} must be in (0, 1].")
-        for name in ("gamma_setting", "learning_starts_setting", "iterations_setting"):
-            value = getattr(self, name)
-            if isinstance(value, str) and value != "auto":
-                raise ValueError(f"{name.removesuffix('_setting')}={value!r}: use 'auto' or a number.")
+        if not (isinstance(self.policy_class, type) and issubclass(self.policy_class, TDMPC2Policy)):
+            raise ValueError(
+                f"policy class {getattr(self.policy_class, '__name__', self.policy_class)} is not a TDMPC2 policy: use "
+                "'MlpPolicy', 'CnnPolicy' or 'MultiInputPolicy' (a file saved by another algorithm loads with that "
+                "algorithm's class, e.g. SAC.load)."
+            )
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer) or self.horizon < 1:
+            raise ValueError(f"horizon={self.horizon!r} must be an integer >= 1.")
+        ranges = {
+            "gamma": (self.gamma_setting, "in (0, 1]", lambda v: 0 < v <= 1),
+            "rho": (self.rho_setting, "in (0, 1]", lambda v: 0 < v <= 1),
+            "learning_starts": (self.learning_starts_setting, "an integer >= 0", lambda v: v >= 0 and float(v).is_integer()),
+            "iterations": (self.iterations_setting, "an integer >= 1", lambda v: v >= 1 and float(v).is_integer()),
+        }
+        for name, (value, expected, valid) in ranges.items():
+            if value == "auto":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not valid(value):
+                raise ValueError(f"{name}={value!r}: use 'auto' or a number {expected}.")
         if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
             raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau={self.tau!r} must be in (0, 1] (the Polyak rate of the target Q heads).")
+        self._check_action_noise()
+
+    def _check_action_noise(self) -> None:
+        """The action noise must broadcast to the (n_envs, *action_shape) actions it is added to."""
+        if self.action_noise is None or self.action_space is None:
+            return
+        expected = (self.n_envs, *self.action_space.shape)
+        noise_shape = np.shape(self.action_noise())
+        self.action_noise.reset()
+        try:
+            broadcast = np.broadcast_shapes(noise_shape, expected)
+        except ValueError:
+            broadcast = None
+        if broadcast != expected:
+            raise ValueError(
+                f"action_noise gives samples of shape {noise_shape}, which do not fit actions of shape {expected} "
+                f"(n_envs, *action_space.shape): build it for the action space, e.g. "
+                f"NormalActionNoise(mean=np.zeros({self.action_space.shape}), sigma=0.1 * np.ones({self.action_space.shape}))."
+            )
 
     def _resolve_settings(self) -> None:
         """
-        Derive gamma, learning_starts, episodic and iterations from the environment. Called from ``_setup_model`` so
-        that ``load()`` (which rebuilds with ``_init_setup_model=False``) resolves them too; without an env, the
+        Derive gamma, rho, learning_starts, episodic and iterations from the environment. Called from ``_setup_model``
+        so that ``load()`` (which rebuilds with ``_init_setup_model=False``) resolves them too; without an env, the
         loaded values are kept.
         """
         if self.env is not None:
             needs_length = "auto" in (self.gamma_setting, self.learning_starts_setting)
             length = episode_length(self.env) if needs_length else 0
+            mujoco = is_gymnasium_mujoco(self.env)
             if self.gamma_setting == "auto":
-                self.gamma = discount_from_episode_length(length)
+                self.gamma = discount_from_episode_length(length, high=0.99 if mujoco else 0.995)
+            if self.rho_setting == "auto":
+                self.rho = 0.7 if mujoco else 0.5
             if self.learning_starts_setting == "auto":
                 self.learning_starts = max(1000, 5 * length)
             if self.episodic_setting == "auto":
                 self.episodic = can_terminate(self.env)
         if self.gamma_setting != "auto":
             self.gamma = float(self.gamma_setting)
+        if self.rho_setting != "auto":
+            self.rho = float(self.rho_setting)
         if self.learning_starts_setting != "auto":
             self.learning_starts = int(self.learning_starts_setting)
         if self.episodic_setting != "auto":
@@ -255,12 +315,17 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         )
 
     def _setup_model(self) -> None:
+        if "seed_updates_done" in self.__dict__:  # a model saved before the burst was resumable
+            self.seed_updates_completed = self.learning_starts if self.__dict__.pop("seed_updates_done") else 0
         self._check_settings()
         self._resolve_settings()
         planner_config = self.planner_config()  # validates the planning settings before anything is built
+        check_observation_space(self.observation_space, self.policy_class.policy_name)  # type: ignore[union-attr]
         if self.replay_buffer_class is None:
             dict_obs = isinstance(self.observation_space, spaces.Dict)
             self.replay_buffer_class = DictSequenceReplayBuffer if dict_obs else SequenceReplayBuffer
+        if self.replay_buffer is None:
+            self._check_replay_buffer_memory()
         if self.replay_buffer_kwargs.get("horizon", self.horizon) != self.horizon:
             raise ValueError(
                 f"replay_buffer_kwargs['horizon']={self.replay_buffer_kwargs['horizon']} differs from horizon={self.horizon}."
@@ -283,6 +348,20 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         if self.compile:
             self.policy.world_model.compile()
 
+    def _check_replay_buffer_memory(self) -> None:
+        """Log the replay buffer's memory at verbose >= 1; refuse one that cannot fit before it is allocated."""
+        needed = sequence_buffer_nbytes(self.buffer_size, self.observation_space, self.action_space, self.n_envs)
+        available = available_memory_bytes()
+        if self.verbose >= 1:
+            print(f"TDMPC2: replay buffer of {self.buffer_size:,} transitions needs about {needed / 2**30:.2f} GiB.")
+        if available is not None and needed > available:
+            fitting = int(self.buffer_size * available / needed * 0.8)
+            raise MemoryError(
+                f"TDMPC2: a replay buffer of buffer_size={self.buffer_size:,} transitions needs about {needed / 2**30:.1f} "
+                f"GiB, but only {available / 2**30:.1f} GiB of memory are available. Use a smaller buffer_size (about "
+                f"{fitting:,} would fit), or smaller observations (e.g. images at 64x64)."
+            )
+
     def set_precision(self, precision: str) -> None:
         """
         Change the dtype of the matrix products of a built model (weights and optimizer states are float32 either way).
@@ -300,6 +379,12 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ):
+        if self.replay_buffer is not None and getattr(self.replay_buffer, "horizon", self.horizon) != self.horizon:
+            raise ValueError(
+                f"horizon was changed to {self.horizon} on a built model whose replay buffer stores windows of "
+                f"horizon={self.replay_buffer.horizon}: build a new model with horizon={self.horizon}, or "
+                f"TDMPC2.load(path, horizon={self.horizon}) (which starts with an empty replay buffer)."
+            )
         # Planning settings may have been changed on the model since it was built.
         self.policy.planner_config = self.planner_config()
         if (reset_num_timesteps or self._last_obs is None) and self.replay_buffer is not None:
@@ -342,7 +427,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             self.policy.set_training_mode(False)
             warm_start = self.policy.warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
             result = self.policy.plan(obs_tensor, warm_start, explore=True)
-            buffer_action = result.action.cpu().numpy()
+            buffer_action = result.action.cpu().numpy().reshape(n_envs, *self.action_space.shape)
             self._warm_start_mean = result.warm_start_mean.cpu().numpy()
             self._last_planner_stats = (result.mean.cpu().numpy(), result.std.cpu().numpy())
             self._plan_times_ms.append(1000 * (time.perf_counter() - start))
@@ -375,21 +460,20 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         if not self.replay_buffer.can_sample():
+            self._warn_if_no_window_can_form()
             return
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.policy.optimizer, self.policy.pi_optimizer])
-        if not self.seed_updates_done:
-            # TD-MPC2 pretrains on the seed data with as many updates as seed steps.
-            gradient_steps = max(gradient_steps, self.learning_starts)
-            self.seed_updates_done = True
-        metrics: list[dict[str, th.Tensor]] = []
         start = time.perf_counter()
-        for _ in range(gradient_steps):
-            batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            metrics.append(self._update(batch))
-            self._n_updates += 1
+        if self.seed_updates_completed < self.learning_starts:
+            # TD-MPC2 pretrains on the seed data with as many updates as seed steps (this call's gradient steps).
+            metrics = self._seed_phase_updates(batch_size)
+        else:
+            metrics = [self._gradient_step(batch_size) for _ in range(gradient_steps)]
         elapsed_ms = 1000 * (time.perf_counter() - start)
         self.policy.set_training_mode(False)
+        if not metrics:
+            return
 
         names = list(metrics[0])
         means = th.stack([th.stack([m[name] for m in metrics]).mean() for name in names]).cpu().numpy()
@@ -397,11 +481,61 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             self.logger.record(f"train/{name}", float(value))
         self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
         self.logger.record("train/precision", self.policy.precision)
-        self.logger.record("train/update_time_ms", elapsed_ms / gradient_steps)
+        self.logger.record("train/update_time_ms", elapsed_ms / len(metrics))
         if self._plan_times_ms:
             self.logger.record("train/plan_time_ms", float(np.mean(self._plan_times_ms)))
             self._plan_times_ms.clear()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _gradient_step(self, batch_size: int) -> dict[str, th.Tensor]:
+        """Sample a batch of windows and do one update."""
+        metrics = self._update(self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))
+        self._n_updates += 1
+        return metrics
+
+    def _seed_phase_updates(self, batch_size: int) -> list[dict[str, th.Tensor]]:
+        """
+        The remaining updates of the burst that ends the seed phase, counted one by one in ``seed_updates_completed`` (so
+        an interrupted burst is resumed by the next ``learn()``, also after save/load). Progress shows in the progress
+        bar (``progress_bar=True``) and, at ``verbose >= 1``, in a line every 10 %.
+        """
+        total = self.learning_starts
+        if self.verbose >= 1:
+            print(
+                f"TDMPC2: seed phase over at step {self.num_timesteps}; pretraining the world model with "
+                f"{total - self.seed_updates_completed} updates ({self.seed_updates_completed}/{total} done)"
+            )
+        progress_bar = getattr(self._progress_bar_callback, "pbar", None)
+        report_every = max(1, total // 10)
+        start, first = time.perf_counter(), self.seed_updates_completed
+        metrics = []
+        while self.seed_updates_completed < total:
+            metrics.append(self._gradient_step(batch_size))
+            self.seed_updates_completed += 1
+            done = self.seed_updates_completed
+            if progress_bar is not None:
+                progress_bar.set_description_str(f"seed-phase updates {done}/{total}")
+            if self.verbose >= 1 and (done % report_every == 0 or done == total):
+                elapsed = time.perf_counter() - start
+                left = elapsed / (done - first) * (total - done)
+                print(f"TDMPC2: seed-phase updates {done}/{total} ({elapsed:.0f} s, about {left:.0f} s left)")
+        if progress_bar is not None:
+            progress_bar.set_description_str("")
+        return metrics
+
+    def _warn_if_no_window_can_form(self) -> None:
+        """Warn once when the stored episodes are all shorter than the horizon, so that no update can ever run."""
+        buffer = self.replay_buffer
+        stored = buffer.buffer_size if buffer.full else buffer.pos
+        if self._warned_no_window or stored < self.horizon or not buffer.dones[:stored].any():
+            return
+        longest = int(buffer.segment_lengths[:stored].max())
+        warnings.warn(
+            f"TDMPC2 cannot train: an update needs windows of horizon={self.horizon} consecutive transitions of one "
+            f"episode, and every stored episode segment is at most {longest} transition(s) long (the episodes end "
+            f"too early). Use horizon <= {longest}, or check why the episodes end after so few steps."
+        )
+        self._warned_no_window = True
 
     def _raise_if_not_finite(self, values: dict[str, th.Tensor]) -> None:
         """Stop before an optimizer step would write NaN/inf into the parameters."""
@@ -418,7 +552,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
     def _update(self, batch: Any) -> dict[str, th.Tensor]:
         """One TD-MPC2 update: world model (consistency, reward, value, termination), policy prior, target Q."""
         model = self.policy.world_model
-        obs = self.policy.preprocess(batch.observations)
+        obs = self.policy.preprocess(batch.observations, leading_dims=2)
         actions, rewards, terminations = batch.actions.float(), batch.rewards.float(), batch.terminations.float()
         horizon = actions.shape[0]
         rho_weights = self.rho ** th.arange(horizon + 1, device=self.device, dtype=th.float32)
@@ -516,8 +650,53 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             progress_bar=progress_bar,
         )
 
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        callback = super()._init_callback(callback, progress_bar)
+        # Kept so that the burst of seed-phase updates (no env steps) can show its progress in the bar.
+        callbacks = callback.callbacks if isinstance(callback, CallbackList) else [callback]
+        self._progress_bar_callback = next((c for c in callbacks if isinstance(c, ProgressBarCallback)), None)
+        return callback
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfTDMPC2],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfTDMPC2:
+        """
+        SB3's ``load``; keyword arguments override the saved attributes, and those of the settings resolved from the
+        env (``gamma``, ``rho``, ``learning_starts``, ``episodic``, ``iterations``, ``precision``) are resolved again.
+
+        :param path: path to the file (or a file-like) the model was saved to
+        :param env: the new environment to run the loaded model on (can be None for prediction only)
+        :param device: device on which the code should run
+        :param custom_objects: objects to replace upon loading (see SB3's ``load``)
+        :param print_system_info: print the system info of the saved model and of this one
+        :param force_reset: force a call to ``reset()`` before training
+        :param kwargs: attributes to change on the loaded model
+        :return: the loaded model
+        """
+        for name in AUTO_SETTINGS:
+            if name in kwargs:
+                kwargs[f"{name}_setting"] = kwargs.pop(name)
+        return super().load(  # type: ignore[return-value]
+            path,
+            env,
+            device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_warm_start_mean", "_last_planner_stats", "_plan_times_ms"]
+        excluded = ["_warm_start_mean", "_last_planner_stats", "_plan_times_ms", "_progress_bar_callback"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "policy.pi_optimizer"], []
