@@ -6,10 +6,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
+from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.noise import NormalActionNoise
 
+import sb3_tdmpc.tdmpc2.tdmpc2 as tdmpc2_module
 from sb3_tdmpc import TDMPC2
-from tests.conftest import DictObsEnv, small_kwargs
+from sb3_tdmpc.common.buffers import sequence_buffer_nbytes
+from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs
 
 
 class DiscreteActionEnv(gym.Env):
@@ -77,6 +81,20 @@ def test_buffer_too_small_for_a_window():
         (dict(policy_kwargs=dict(model_size=1, num_q=1)), "num_q"),
         (dict(policy_kwargs=dict(model_size=1, latent_dim=20, simnorm_dim=8)), "simnorm_dim"),
         (dict(policy_kwargs=dict(model_size=1, episodic=True)), "episodic"),
+        (dict(gamma=0.0), r"gamma=0.0: use 'auto' or a number in \(0, 1\]"),
+        (dict(gamma=1.5), r"gamma=1.5"),
+        (dict(rho=0.0), r"rho=0.0"),
+        (dict(rho="sometimes"), r"rho='sometimes'"),
+        (dict(tau=0.0), r"tau=0.0 must be in \(0, 1\]"),
+        (dict(tau=2.0), r"tau=2.0"),
+        (dict(temperature=0.0), r"temperature=0.0 must be > 0"),
+        (dict(learning_starts=-1), r"learning_starts=-1: use 'auto' or a number an integer >= 0"),
+        (dict(learning_starts=2.5), r"learning_starts=2.5"),
+        (dict(iterations=0), r"iterations=0"),
+        (dict(horizon=2.5), r"horizon=2.5 must be an integer"),
+        (dict(policy_kwargs=dict(model_size=1, vmin=5.0, vmax=-5.0)), r"vmin=5.0 must be below vmax=-5.0"),
+        (dict(optimize_memory_usage=True), r"optimize_memory_usage=True.*use optimize_memory_usage=False"),
+        (dict(precision="float16"), r"precision='float16': choose one of"),
     ],
 )
 def test_impossible_settings(kwargs, message):
@@ -107,3 +125,78 @@ def test_non_finite_loss_stops_and_keeps_saved_model(tmp_path):
         assert np.array_equal(b.numpy(), p.detach().numpy()), "a non-finite update must not touch the parameters"
     assert os.path.getmtime(saved) == saved_mtime
     TDMPC2.load(saved)  # the last saved model is intact
+
+
+def test_action_noise_of_another_dimension():
+    wrong = NormalActionNoise(mean=np.zeros(3), sigma=0.1 * np.ones(3))
+    with pytest.raises(
+        ValueError, match=r"action_noise gives samples of shape \(3,\), which do not fit actions of shape \(1, 1\)"
+    ):
+        TDMPC2("MlpPolicy", "Pendulum-v1", action_noise=wrong, **small_kwargs())
+    TDMPC2("MlpPolicy", "Pendulum-v1", action_noise=NormalActionNoise(np.zeros(1), 0.1 * np.ones(1)), **small_kwargs())
+
+
+def test_horizon_changed_on_a_built_model():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    model.learn(10)
+    model.horizon = 5
+    with pytest.raises(ValueError, match=r"horizon was changed to 5 .* windows of horizon=3"):
+        model.learn(10, reset_num_timesteps=False)
+
+
+def test_episode_start_of_the_wrong_length():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    obs = np.zeros((2, 3), np.float32)
+    with pytest.raises(ValueError, match=r"episode_start has 3 entries for 2 observation\(s\)"):
+        model.predict(obs, episode_start=np.array([True, False, True]))
+    model.predict(obs, episode_start=np.array([True, False]))
+
+
+def test_loading_a_file_of_another_algorithm(tmp_path):
+    SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "sac")
+    with pytest.raises(ValueError, match=r"is not a TDMPC2 policy.*saved by another algorithm"):
+        TDMPC2.load(tmp_path / "sac")
+
+
+class FloatImageEnv(gym.Env):
+    observation_space = spaces.Box(0.0, 1.0, (3, 64, 64), np.float32)
+    action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        return np.zeros((3, 64, 64), np.float32), {}
+
+    def step(self, action):
+        return np.zeros((3, 64, 64), np.float32), 0.0, False, False, {}
+
+
+def test_float_images_with_cnn_policy_refused_before_the_buffer_exists(monkeypatch):
+    def no_allocation(*args, **kwargs):
+        raise AssertionError("the replay buffer must not be built")
+
+    monkeypatch.setattr(tdmpc2_module.SequenceReplayBuffer, "__init__", no_allocation)
+    # 1M transitions of 3x64x64 float32 images (and next images) would be about 92 GiB
+    with pytest.raises(ValueError, match=r"'CnnPolicy' needs image observations \(uint8 Box"):
+        TDMPC2("CnnPolicy", FloatImageEnv(), buffer_size=1_000_000)
+
+
+def test_replay_buffer_too_large_for_memory(monkeypatch, capsys):
+    monkeypatch.setattr(tdmpc2_module, "available_memory_bytes", lambda: 2**29)
+    # 40x40x3 uint8 images and next images, 1-d float32 actions, planner mean/std, reward/done/timeout, segment length
+    expected = sequence_buffer_nbytes(100_000, ImageObsEnv.observation_space, ImageObsEnv.action_space)
+    assert expected == 100_000 * (2 * 40 * 40 * 3 + 3 * 4 + 3 * 4 + 4)
+    with pytest.raises(MemoryError, match=r"buffer_size=100,000 transitions needs about 0.9 GiB, but only 0.5 GiB"):
+        TDMPC2("CnnPolicy", ImageObsEnv(), buffer_size=100_000, verbose=1)
+    assert "replay buffer of 100,000 transitions needs about 0.90 GiB" in capsys.readouterr().out
+    model = TDMPC2(
+        "CnnPolicy", ImageObsEnv(), buffer_size=1000, **{k: v for k, v in small_kwargs().items() if k != "buffer_size"}
+    )
+    assert model.replay_buffer.buffer_size == 1000
+
+
+def test_buffer_nbytes_matches_the_allocated_arrays():
+    model = TDMPC2("MultiInputPolicy", DictObsEnv(), **small_kwargs(buffer_size=500))
+    buffer = model.replay_buffer
+    arrays = [*buffer.observations.values(), *buffer.next_observations.values()]
+    arrays += [buffer.actions, buffer.rewards, buffer.dones, buffer.timeouts, buffer.planner_means, buffer.planner_stds]
+    arrays.append(buffer.segment_lengths)
+    assert sequence_buffer_nbytes(500, model.observation_space, model.action_space) == sum(a.nbytes for a in arrays)

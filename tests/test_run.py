@@ -150,3 +150,134 @@ def test_random_shift_moves_whole_images_by_at_most_pad():
     rows, cols = (shifted[:, 0] == 1).nonzero()[:, 1], (shifted[:, 0] == 1).nonzero()[:, 2]
     assert th.all((rows - 4).abs() <= 2) and th.all((cols - 4).abs() <= 2)
     assert len(set(zip(rows.tolist(), cols.tolist(), strict=True))) > 5  # different offsets per image
+
+
+def test_seed_phase_burst_reports_progress(capsys):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", verbose=1, **small_kwargs(learning_starts=50))
+    model.learn(55)
+    out = capsys.readouterr().out
+    assert "seed phase over at step 51; pretraining the world model with 50 updates (0/50 done)" in out
+    for done in range(5, 51, 5):
+        assert f"seed-phase updates {done}/50 (" in out
+
+
+def test_seed_phase_burst_shows_in_the_progress_bar(monkeypatch):
+    from tqdm.rich import tqdm_rich
+
+    descriptions = []
+    original = tqdm_rich.set_description_str
+    monkeypatch.setattr(
+        tqdm_rich,
+        "set_description_str",
+        lambda self, desc=None, refresh=True: descriptions.append(desc) or original(self, desc),
+    )
+    TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=20)).learn(25, progress_bar=True)
+    assert descriptions[:2] == ["seed-phase updates 1/20", "seed-phase updates 2/20"]
+    assert descriptions[-2:] == ["seed-phase updates 20/20", ""]
+
+
+def test_interrupted_seed_phase_burst_is_resumed(tmp_path):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs(learning_starts=50))
+    update = model._update
+    calls = []
+
+    def interrupted_update(batch):
+        calls.append(1)
+        if len(calls) == 21:
+            raise KeyboardInterrupt
+        return update(batch)
+
+    model._update = interrupted_update
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(60)
+    assert model.seed_updates_completed == 20 and model._n_updates == 20
+    del model._update
+    model.save(tmp_path / "interrupted")
+    loaded = TDMPC2.load(tmp_path / "interrupted", env=make_vec_env("Pendulum-v1"))
+    assert loaded.seed_updates_completed == 20
+    loaded.replay_buffer = model.replay_buffer
+    loaded.learn(5, reset_num_timesteps=False)
+    # the first train call does the 30 missing updates of the burst, the next 4 one update each
+    assert loaded.seed_updates_completed == 50 and loaded._n_updates == 54
+    loaded.learn(5, reset_num_timesteps=False)
+    assert loaded._n_updates == 59
+
+
+def test_episodes_shorter_than_the_horizon_warn_once():
+    env = gym.wrappers.TimeLimit(gym.make("Pendulum-v1").unwrapped, max_episode_steps=2)
+    model = TDMPC2("MlpPolicy", env, **small_kwargs(learning_starts=10, gamma=0.9))
+    with pytest.warns(UserWarning, match=r"horizon=3 .* at most 2 transition\(s\) long") as record:
+        model.learn(40)
+    assert sum("cannot train" in str(w.message) for w in record) == 1
+    assert model._n_updates == 0
+
+
+class MatrixActionEnv(gym.Env):
+    """Box actions of shape (2, 2) (SB3's test_action_spaces uses the same)."""
+
+    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    action_space = gym.spaces.Box(np.full((2, 2), -1.0, np.float32), np.full((2, 2), 3.0, np.float32))
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.steps = 0
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        assert action.shape == (2, 2) and self.action_space.contains(action.astype(np.float32))
+        self.steps += 1
+        return self.observation_space.sample(), -float(np.abs(action - 1).sum()), False, self.steps >= 20, {}
+
+
+def test_multidimensional_box_actions():
+    model = TDMPC2("MlpPolicy", MatrixActionEnv(), **small_kwargs(learning_starts=30, gamma=0.9))
+    model.learn(60)
+    action, state = model.predict(np.zeros(3, np.float32), deterministic=True)
+    assert action.shape == (2, 2) and state.shape == (1, 3, 4)
+    assert model.replay_buffer.actions.shape[-1] == 4 and np.abs(model.replay_buffer.actions).max() <= 1
+
+
+@pytest.mark.parametrize(
+    "observation_space, features",
+    [
+        (gym.spaces.Discrete(4, start=1), 4),
+        (gym.spaces.MultiDiscrete([4, 3]), 7),
+        (gym.spaces.MultiBinary(8), 8),
+        (gym.spaces.MultiBinary((3, 2)), 6),
+    ],
+)
+def test_discrete_observation_spaces(observation_space, features):
+    env = gym.make("Pendulum-v1")
+    env = gym.wrappers.TransformObservation(env, lambda obs: observation_space.sample(), observation_space)
+    model = TDMPC2("MlpPolicy", env, seed=0, **small_kwargs(learning_starts=40))
+    model.learn(60)
+    sample = observation_space.sample()
+    action, _ = model.predict(sample, deterministic=True)
+    assert action.shape == (1,)
+    # one-hot inputs: the encoder sees as many features as SB3's preprocessing gives
+    assert model.policy.world_model.encoder[0].body[0][0].in_features == features
+    obs = model.policy.obs_to_tensor(sample)[0]
+    assert model.policy.preprocess(obs).shape == (1, features)
+    windows = model.replay_buffer.sample(5)
+    assert model.policy.preprocess(windows.observations, leading_dims=2).shape == (4, 5, features)
+
+
+def test_discrete_observations_one_hot():
+    from sb3_tdmpc.tdmpc2.policies import preprocess_entry
+
+    windows = th.tensor([[[1], [3]], [[2], [1]]])  # (H + 1, B, 1) as the buffer stores Discrete(3, start=1)
+    one_hot = preprocess_entry(windows, gym.spaces.Discrete(3, start=1), 2, True)
+    assert th.equal(one_hot, th.tensor([[[1.0, 0, 0], [0, 0, 1]], [[0, 1, 0], [1, 0, 0]]]))
+    multi = preprocess_entry(th.tensor([[0, 2], [3, 1]]), gym.spaces.MultiDiscrete([4, 3]), 1, True)
+    assert th.equal(multi, th.tensor([[1.0, 0, 0, 0, 0, 0, 1], [0, 0, 0, 1, 0, 1, 0]]))
+
+
+@pytest.mark.parametrize(
+    "env_id, gamma, rho", [("InvertedPendulum-v5", 0.99, 0.7), ("HalfCheetah-v5", 0.99, 0.7), ("Pendulum-v1", 0.975, 0.5)]
+)
+def test_auto_gamma_and_rho_follow_the_official_mujoco_settings(env_id, gamma, rho):
+    model = TDMPC2("MlpPolicy", env_id, **small_kwargs())
+    assert model.gamma == pytest.approx(gamma) and model.rho == rho
+    assert model.policy.planner_config.discount == pytest.approx(gamma)
+    explicit = TDMPC2("MlpPolicy", env_id, gamma=0.9, rho=0.6, **small_kwargs())
+    assert explicit.gamma == 0.9 and explicit.rho == 0.6

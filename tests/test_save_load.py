@@ -96,3 +96,44 @@ def test_policy_save_load(trained, tmp_path):
     np.testing.assert_allclose(
         policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-6
     )
+
+
+def test_load_applies_the_overrides_of_auto_settings(trained):
+    _, path = trained
+    loaded = TDMPC2.load(path, gamma=0.9, rho=0.6, learning_starts=7, episodic=False, iterations=3, precision="auto")
+    assert (loaded.gamma, loaded.rho, loaded.learning_starts, loaded.episodic, loaded.iterations) == (0.9, 0.6, 7, False, 3)
+    assert loaded.policy.planner_config.discount == 0.9 and loaded.policy.planner_config.iterations == 3
+    # episodic changes the networks (a termination head): a clear error instead of a state-dict dump alone
+    with pytest.raises(ValueError, match=r"do not fit this model's networks.*termination head: True"):
+        TDMPC2.load(path, episodic=True)
+    # and they are resolved again from the env when set back to "auto"
+    again = TDMPC2.load(path, env=make_vec_env("Pendulum-v1"), gamma="auto", rho="auto")
+    assert again.gamma == pytest.approx(0.975) and again.rho == 0.5
+
+
+def test_load_with_the_policy_kwargs_it_was_built_with(trained):
+    model, path = trained
+    loaded = TDMPC2.load(path, policy_kwargs=dict(model.policy_kwargs))
+    assert loaded.policy_kwargs == model.policy_kwargs
+    assert "episodic" not in loaded.policy_kwargs and "precision" not in loaded.policy_kwargs
+    with pytest.raises(ValueError, match="policy kwargs"):
+        TDMPC2.load(path, policy_kwargs=dict(model.policy_kwargs, mlp_dim=64))
+
+
+def test_policy_save_load_keeps_the_planner(trained, tmp_path):
+    model, _ = trained
+    model.policy.save(tmp_path / "policy.pth")
+    loaded = type(model.policy).load(tmp_path / "policy.pth")
+    assert loaded.planner_config == model.policy.planner_config
+    assert loaded.planner_config.num_samples == 16 and loaded.planner_config.discount == pytest.approx(0.975)
+    obs = np.random.default_rng(0).normal(size=(3, 3)).astype(np.float32)
+    np.testing.assert_allclose(model.policy.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+
+
+def test_model_saved_before_the_resumable_burst_loads(trained, tmp_path):
+    model, _ = trained
+    del model.seed_updates_completed
+    model.seed_updates_done = True  # the attribute of earlier versions
+    model.save(tmp_path / "old")
+    loaded = TDMPC2.load(tmp_path / "old")
+    assert loaded.seed_updates_completed == loaded.learning_starts and "seed_updates_done" not in loaded.__dict__

@@ -694,6 +694,30 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             **kwargs,
         )
 
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, dict],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """
+        SB3's ``set_parameters``, with a clear error when the saved networks differ from this model's.
+
+        :param load_path_or_dict: a saved model, or a dict of state dicts
+        :param exact_match: require every network and optimizer of the model to be in the saved parameters
+        :param device: device the parameters are loaded on
+        """
+        try:
+            super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        except RuntimeError as error:
+            if "state_dict" not in str(error):
+                raise
+            raise ValueError(
+                f"The saved parameters do not fit this model's networks: the architecture is set by policy_kwargs and "
+                f"by episodic (termination head: {self.episodic}), which must be those the parameters were saved with "
+                f"(do not override them in load()).\n{error}"
+            ) from error
+
     def _excluded_save_params(self) -> list[str]:
         excluded = ["_warm_start_mean", "_last_planner_stats", "_plan_times_ms", "_progress_bar_callback"]
         return [*super()._excluded_save_params(), *excluded]
