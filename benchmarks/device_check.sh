@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# The GPU check of sb3_tdmpc in one prepared run (at most about 8 minutes on one GPU):
+#   1. the CUDA-marked tests (tests/test_cuda.py: learn/predict/save/load on CUDA in float32 and bfloat16, CPU-GPU
+#      agreement, compile=True);
+#   2. benchmarks/speed.py on the device: float32 and bfloat16 eager, then compile=True;
+#   3. a 20k-step dmc/cartpole-swingup-v0 training run (precision "auto") through the zoo: env steps/s and eval return;
+# then a summary table. Everything is written under $OUT (the device tool's output folder) or
+# benchmarks/results/device_check/. Each step has a time limit, so the script ends in time even if a step is slow.
+#
+#   bash benchmarks/device_check.sh                          # on a machine with a GPU
+#   bash benchmarks/device_check.sh --device cpu --quick     # dry run of every step on a CPU (tests/test_benchmarks.py)
+set -uo pipefail
+cd "$(dirname "$0")/.."
+
+device=cuda
+quick=0
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --device) device="$2"; shift 2 ;;
+    --quick) quick=1; shift ;;
+    *) echo "unknown argument $1 (use --device cuda|cpu, --quick)"; exit 2 ;;
+  esac
+done
+out="${OUT:-benchmarks/results/device_check}"
+mkdir -p "$out"
+export MUJOCO_GL="${MUJOCO_GL:-egl}" PYTHONUNBUFFERED=1
+python=${PYTHON:-python}
+$python -c "import torch; print('torch', torch.__version__, '| cuda', torch.cuda.is_available(), '|', torch.cuda.get_device_name() if torch.cuda.is_available() else 'no GPU')" | tee "$out/device.txt"
+
+if [[ $quick == 1 ]]; then
+  sizes=(1); repeats=1; learn_steps=1; train_steps=300; eval_freq=300; eval_episodes=1
+  train_params=(learning_starts:100 "policy_kwargs:dict(model_size=1)" num_samples:32 num_elites:8 num_pi_trajs:4 iterations:2 batch_size:32)
+  limits=(120 300 0 240)   # tests, speed, compile (skipped), training
+else
+  sizes=(1 5); repeats=5; learn_steps=20; train_steps=20000; eval_freq=5000; eval_episodes=3
+  train_params=()
+  limits=(90 150 150 270)
+fi
+
+echo "== 1. CUDA-marked tests"
+timeout "${limits[0]}" $python -m pytest tests/test_cuda.py -m cuda -q -p no:cacheprovider 2>&1 | tee "$out/tests.log" | tail -5
+tests_status=${PIPESTATUS[0]}
+
+echo "== 2. speed ($device): float32 and bfloat16 eager"
+timeout "${limits[1]}" $python benchmarks/speed.py --devices "$device" --sizes "${sizes[@]}" --repeats "$repeats" \
+  --learn-steps "$learn_steps" --output "$out/speed_{device}.json" 2>&1 | grep -v Warning | tee "$out/speed.log" | tail -14
+if [[ ${limits[2]} -gt 0 ]]; then
+  echo "== 2b. speed ($device): compile=True"
+  timeout "${limits[2]}" $python benchmarks/speed.py --devices "$device" --sizes 5 --repeats "$repeats" \
+    --learn-steps "$learn_steps" --compile --output "$out/speed_{device}.json" 2>&1 | grep -v Warning | tee "$out/speed_compile.log" | tail -8
+else
+  echo "== 2b. compile=True skipped in --quick mode (it compiles for minutes on a CPU)"
+fi
+
+echo "== 3. training: dmc/cartpole-swingup-v0, $train_steps steps, precision auto, on $device"
+start=$(date +%s)
+timeout "${limits[3]}" $python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/cartpole-swingup-v0 -n "$train_steps" \
+  --eval-freq "$eval_freq" --eval-episodes "$eval_episodes" --device "$device" -f "$out/logs" --seed 0 \
+  -params precision:"'auto'" "${train_params[@]}" > "$out/train.log" 2>&1
+train_status=$?
+train_seconds=$(($(date +%s) - start))
+tail -3 "$out/train.log"
+
+echo "== summary"
+$python - "$out" "$device" "$tests_status" "$train_status" "$train_seconds" "$train_steps" <<'EOF'
+import json, sys
+from pathlib import Path
+
+import numpy as np
+
+out, device, tests_status, train_status, seconds, steps = sys.argv[1:]
+rows = [("CUDA tests", "passed" if tests_status == "0" else f"exit status {tests_status} (see tests.log)")]
+for name in (f"speed_{device}.json", f"speed_{device}_compile.json"):
+    path = Path(out) / name
+    if not path.exists():
+        continue
+    report = json.loads(path.read_text())
+    tag = "compile" if report["compile"] else "eager"
+    for size, result in report["sizes"].items():
+        for precision, calls in result["precisions"].items():
+            cells = [f"{calls[c]['median_ms']:.1f} ms" for c in ("predict_1", "update")]
+            steps_per_s = calls["learn_step"]["steps_per_s"]
+            rows.append((f"size {size} {precision} {tag}", f"plan {cells[0]}, update {cells[1]}, learn {steps_per_s:.1f} env steps/s"))
+evaluations = sorted(Path(out, "logs").glob("tdmpc2/*/evaluations.npz"))
+data = np.load(evaluations[-1]) if evaluations else None
+if train_status == "0":
+    status, done = "finished", int(steps)
+else:  # killed by its time limit: the last evaluation tells how far it got
+    status = f"stopped by its time limit (exit {train_status}, see train.log)"
+    done = int(data["timesteps"][-1]) if data is not None and len(data["timesteps"]) else 0
+status += f"; {done} of {steps} env steps in {seconds} s wall ({done / int(seconds):.1f} env steps/s incl. evaluations)"
+rows.append(("training", status))
+curve = ", ".join(f"step {int(t)}: {r.mean():.0f}" for t, r in zip(data["timesteps"], data["results"])) if data is not None else ""
+rows.append(("training eval return", curve or "no evaluation finished"))
+width = max(len(name) for name, _ in rows)
+for name, value in rows:
+    print(f"{name:<{width}}  {value}")
+(Path(out) / "summary.txt").write_text("\n".join(f"{name:<{width}}  {value}" for name, value in rows) + "\n")
+EOF
