@@ -11,12 +11,10 @@ Pendulum-v1:
   n_timesteps: 20000
   policy: 'MlpPolicy'
 
-# The official TD-MPC2 code caps the discount at 0.99 and uses rho 0.7 on Gymnasium MuJoCo tasks.
+# On Gymnasium MuJoCo tasks gamma="auto" and rho="auto" resolve to the official code's 0.99 cap and rho 0.7.
 InvertedPendulum-v5: &mujoco-defaults
   n_timesteps: !!float 5e4
   policy: 'MlpPolicy'
-  gamma: 0.99
-  rho: 0.7
 
 HalfCheetah-v5:
   <<: *mujoco-defaults

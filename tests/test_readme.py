@@ -1,0 +1,132 @@
+"""
+The README runs as written: every Python block and every command of its bash blocks, in order, in a copy of the
+repository, with the training budgets cut (fewer steps, seeds and evaluation episodes; nothing else changed).
+Install lines (CI installs the package) and the test command itself are skipped.
+"""
+
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+# Python blocks: budget literals -> cut values (each must occur in the README, so the cuts cannot silently go stale).
+PYTHON_CUTS = {"1_000_000": "300", "range(1000)": "range(5)", "eval_freq=10_000": "eval_freq=150"}
+# Training flags of the zoo-style commands -> cut values (added when missing).
+TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
+# Added to the -params of tdmpc2 runs (the zoo keeps only the last -params): a short seed phase and a small planner, so
+# that evaluations of 500- or 1000-step episodes take seconds.
+TDMPC2_BUDGET = "learning_starts:20 num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1"
+
+
+def blocks(language: str) -> list[str]:
+    return re.findall(rf"```{language}\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def commands() -> list[str]:
+    """The commands of the README's bash blocks (continuation lines joined, comments dropped)."""
+    lines = []
+    for block in blocks("bash"):
+        block = block.replace("\\\n", " ")
+        for line in block.splitlines():
+            line = line.split(" #")[0].strip()
+            if line and not line.startswith("#"):
+                lines.append(line)
+    return lines
+
+
+def set_flag(tokens: list[str], flag: str, value: str) -> list[str]:
+    if flag in tokens:
+        index = tokens.index(flag)
+        return [*tokens[: index + 1], value, *tokens[index + 2 :]]
+    return [*tokens, flag, value]
+
+
+def with_tdmpc2_budget(tokens: list[str]) -> list[str]:
+    """Add the budget to the command's -params (a zoo train command of tdmpc2)."""
+    if "-params" in tokens:
+        index = tokens.index("-params") + 1
+        return [*tokens[:index], *TDMPC2_BUDGET.split(), *tokens[index:]]
+    return [*tokens, "-params", *TDMPC2_BUDGET.split()]
+
+
+def cut(command: str, output: Path) -> list[str] | None:
+    """The command with a cut budget, or None when it is not run here."""
+    tokens = shlex.split(command)
+    if tokens[0] == "export" or tokens[:2] == ["pip", "install"] or tokens[:3] == ["python", "-m", "pytest"]:
+        return None
+    if tokens[0] == "bash" and tokens[1].endswith("device_check.sh"):
+        return [*tokens, "--device", "cpu", "--quick"]
+    if tokens[0] != "python":
+        raise AssertionError(f"README command not covered by the README test: {command}")
+    tokens[0] = sys.executable
+    module = tokens[2] if tokens[1] == "-m" else tokens[1]
+    if module == "sb3_tdmpc.train":
+        for flag, value in TRAIN_CUTS.items():
+            tokens = set_flag(tokens, flag, value)
+        return with_tdmpc2_budget(tokens) if "sac" not in tokens else tokens
+    if module == "sb3_tdmpc.enjoy":
+        return set_flag(tokens, "-n", "20")
+    if module in ("sb3_tdmpc.compare", "benchmarks/learning.py"):
+        steps_flag = "-n" if module == "sb3_tdmpc.compare" else "--steps"
+        for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "20", "--eval-episodes": "1"}.items():
+            tokens = set_flag(tokens, flag, value)
+        if "--algo-args" in tokens and tokens[tokens.index("--algo-args") + 1] == "tdmpc2":
+            index = tokens.index("--algo-args") + 2
+            tokens[index] = shlex.join(with_tdmpc2_budget(shlex.split(tokens[index])))
+        else:
+            tokens += ["--algo-args", "tdmpc2", f"-params {TDMPC2_BUDGET}"]
+        return set_flag(tokens, "--output", str(output / "learning.json")) if module == "benchmarks/learning.py" else tokens
+    if module == "benchmarks/speed.py":
+        for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
+            tokens = set_flag(tokens, flag, value)
+        return set_flag(tokens, "--output", str(output / "speed_{device}.json"))
+    raise AssertionError(f"README command not covered by the README test: {command}")
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    """A copy of the repository's tracked files, so that the README's relative paths work and nothing lands in it."""
+    copy = tmp_path_factory.mktemp("readme") / "repo"
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    for name in tracked:
+        if (ROOT / name).is_file():
+            (copy / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, copy / name)
+    return copy
+
+
+def run(args: list[str], cwd: Path, timeout: int = 600) -> None:
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(cwd)}
+    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout, check=False)
+    assert result.returncode == 0, f"{shlex.join(args)}\n{result.stdout[-2000:]}\n{result.stderr[-4000:]}"
+
+
+def test_python_blocks_run(workdir):
+    python = blocks("python")
+    assert python, "the README has no Python block"
+    source = "\n".join(python)
+    for literal in PYTHON_CUTS:
+        assert literal in source, f"cut {literal!r} no longer in the README: update PYTHON_CUTS"
+    for index, block in enumerate(python):
+        for literal, replacement in PYTHON_CUTS.items():
+            block = block.replace(literal, replacement)
+        script = workdir / f"readme_block_{index}.py"
+        script.write_text(block)
+        run([sys.executable, str(script)], workdir)
+
+
+def test_commands_run(workdir, tmp_path):
+    listed = commands()
+    assert any("sb3_tdmpc.train" in command for command in listed) and "python -m pytest tests" in listed
+    for command in listed:
+        args = cut(command, tmp_path)
+        if args is not None:
+            run(args, workdir)
