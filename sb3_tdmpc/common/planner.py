@@ -1,4 +1,4 @@
-"""MPPI planning in the latent space of a TD-MPC2 world model (all environments in one batched call)."""
+"""MPPI (or CEM) planning in the latent space of a TD-MPC2 world model (all environments in one batched call)."""
 
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -9,11 +9,14 @@ import torch.nn.functional as F
 from sb3_tdmpc.common.distributional import two_hot_inv
 from sb3_tdmpc.common.world_model import WorldModel
 
+# How the elites are weighted: "mppi" by exp(temperature * (v - v_max)) (TD-MPC2), "cem" equally.
+PLANNERS = ("mppi", "cem")
+
 
 @dataclass
 class MPPIConfig:
     """
-    Settings of the MPPI planner.
+    Settings of the sampling planner: MPPI (TD-MPC2's), or CEM with ``planner="cem"``.
 
     :param horizon: planning horizon H
     :param iterations: MPPI iterations
@@ -25,6 +28,8 @@ class MPPIConfig:
     :param max_std: upper bound (and initial value) of the sampling std
     :param discount: discount of the value estimate
     :param episodic: cut the value estimate at predicted terminations
+    :param planner: "mppi" (the elites weighted by ``exp(temperature * (v - v_max))``) or "cem" (the elites weighted
+        equally; ``temperature`` is then unused), see :func:`plan`
     """
 
     horizon: int = 3
@@ -37,8 +42,11 @@ class MPPIConfig:
     max_std: float = 2.0
     discount: float = 0.99
     episodic: bool = False
+    planner: str = "mppi"
 
     def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner={self.planner!r}: choose one of {PLANNERS}.")
         if self.horizon < 1 or self.iterations < 1:
             raise ValueError(f"horizon={self.horizon} and iterations={self.iterations} must both be >= 1.")
         if not 0 <= self.num_pi_trajs < self.num_samples:
@@ -128,6 +136,12 @@ def plan(
     model, refit mean/std to the elites weighted by ``exp(temperature * (v - v_max))``; then execute the first action
     of one elite drawn by its weight.
 
+    With ``config.planner="cem"`` (cross-entropy method) the elites are weighted equally: mean/std are refitted to their
+    plain mean and std, and the executed action is the first action of an elite drawn uniformly. Everything else is
+    MPPI's (sampling, policy-prior sequences, top-k elites, std bounds, warm start, exploration noise), so that the two
+    planners differ only in the weighting; executing CEM's mean instead would change the exploration as well (no
+    draw among the elites), and a comparison of the two would no longer isolate the weighting.
+
     Same computation as the official loop, with work that does not change left out of it: the policy-prior sequences
     are the same in every iteration, so their rewards and final latents are computed once (only their terminal value,
     which samples the policy and the Q heads, is redrawn); and the first step of every sequence starts from its env's
@@ -174,8 +188,11 @@ def plan(
         value = value.view(n_envs, num_samples).nan_to_num(0.0)
         elite_value, elite_index = value.topk(config.num_elites, dim=1)
         elite_actions = actions.gather(2, elite_index[None, :, :, None].expand(horizon, -1, -1, action_dim))
-        # softmax(temperature * v) == exp(temperature * (v - v_max)) / sum(...)
-        elite_weight = F.softmax(config.temperature * elite_value, dim=1)  # (n_envs, num_elites)
+        if config.planner == "cem":
+            elite_weight = th.full_like(elite_value, 1 / config.num_elites)
+        else:
+            # softmax(temperature * v) == exp(temperature * (v - v_max)) / sum(...)
+            elite_weight = F.softmax(config.temperature * elite_value, dim=1)  # (n_envs, num_elites)
         weight = elite_weight[None, :, :, None]
         mean = (weight * elite_actions).sum(dim=2)
         std = (weight * (elite_actions - mean.unsqueeze(2)).pow(2)).sum(dim=2).sqrt().clamp(config.min_std, config.max_std)

@@ -75,6 +75,9 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
     :param temperature: MPPI temperature of the elite weights ``exp(temperature * (v - v_max))``
     :param min_std: lower bound of the MPPI std
     :param max_std: upper bound and initial value of the MPPI std
+    :param planner: "mppi" (TD-MPC2's planner) or "cem": the same sampling, elites and warm start with the elites
+        weighted equally, in the refit of mean/std and in the draw of the executed action (see
+        :func:`~sb3_tdmpc.common.planner.plan`)
     :param policy_constraint: TD-M(PC)^2: add ``-beta * log N(pi_sample; planner mean, planner std)`` to the policy loss
     :param prior_coef: TD-M(PC)^2 coefficient; ``beta = prior_coef * action_dim / 61``
     :param constraint_q_scale_threshold: the constraint is active once the Q scale exceeds this value
@@ -138,6 +141,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         temperature: float = 0.5,
         min_std: float = 0.05,
         max_std: float = 2.0,
+        planner: str = "mppi",
         policy_constraint: bool = False,
         prior_coef: float = 1.0,
         constraint_q_scale_threshold: float = 2.0,
@@ -204,6 +208,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         self.temperature = temperature
         self.min_std = min_std
         self.max_std = max_std
+        self.planner = planner
         self.policy_constraint = policy_constraint
         self.prior_coef = prior_coef
         self.constraint_q_scale_threshold = constraint_q_scale_threshold
@@ -300,7 +305,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             self.iterations = int(self.iterations_setting)
 
     def planner_config(self) -> MPPIConfig:
-        """The MPPI settings of this model."""
+        """The planner settings of this model."""
         return MPPIConfig(
             horizon=self.horizon,
             iterations=self.iterations,
@@ -312,6 +317,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             max_std=self.max_std,
             discount=self.gamma,
             episodic=self.episodic,
+            planner=self.planner,
         )
 
     def _setup_model(self) -> None:

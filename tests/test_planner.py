@@ -1,0 +1,99 @@
+"""The planner's options: CEM (elites weighted equally) beside MPPI, on a world model whose values are known."""
+
+import pytest
+import torch as th
+import torch.nn.functional as F
+
+from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
+from tests.conftest import small_kwargs
+from tests.test_math import QuadraticRewardModel
+
+GOAL = th.tensor([0.5, -0.3])
+
+
+def first_iteration_elites(
+    model: QuadraticRewardModel, config: MPPIConfig, n_envs: int, seed: int
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The elites of the first iteration of :func:`plan` from a zero warm start without policy-prior sequences, rebuilt from
+    the same random stream (the quadratic model draws no random numbers itself).
+
+    :return: elite sequences (H, n_envs, num_elites, A) and their values (n_envs, num_elites), best first
+    """
+    assert config.num_pi_trajs == 0
+    shape = (config.horizon, n_envs, config.num_samples, model.action_dim)
+    sampled = (config.max_std * th.randn(shape, generator=th.Generator().manual_seed(seed))).clamp(-1, 1)
+    value = estimate_value(model, th.zeros(n_envs, 1, 4), sampled, config).view(n_envs, config.num_samples)
+    elite_value, elite_index = value.topk(config.num_elites, dim=1)
+    elites = sampled.gather(2, elite_index[None, :, :, None].expand(config.horizon, -1, -1, model.action_dim))
+    return elites, elite_value
+
+
+def plan_once(config: MPPIConfig, n_envs: int, seed: int):
+    return plan(
+        QuadraticRewardModel(GOAL),
+        th.zeros(n_envs, 4),
+        th.zeros(n_envs, config.horizon, 2),
+        config,
+        explore=False,
+        generator=th.Generator().manual_seed(seed),
+    )
+
+
+def test_cem_refits_to_the_unweighted_elite_mean_and_std():
+    config = dict(horizon=3, iterations=1, num_samples=64, num_elites=8, num_pi_trajs=0, temperature=5.0, discount=0.9)
+    cem, mppi = MPPIConfig(**config, planner="cem"), MPPIConfig(**config)
+    elites, elite_value = first_iteration_elites(QuadraticRewardModel(GOAL), cem, n_envs=3, seed=4)
+    cem_mean = elites.mean(dim=2)  # (H, n_envs, A)
+    cem_std = (elites - cem_mean.unsqueeze(2)).pow(2).mean(dim=2).sqrt().clamp(cem.min_std, cem.max_std)
+    weight = F.softmax(mppi.temperature * elite_value, dim=1)[None, :, :, None]
+    mppi_mean = (weight * elites).sum(dim=2)
+
+    result = plan_once(cem, n_envs=3, seed=4)
+    th.testing.assert_close(result.mean, cem_mean[0], rtol=0, atol=1e-6)
+    th.testing.assert_close(result.std, cem_std[0], rtol=0, atol=1e-6)
+    th.testing.assert_close(result.warm_start_mean[:, :-1], cem_mean[1:].transpose(0, 1), rtol=0, atol=1e-6)
+    # the executed action is the first action of one of the elites
+    distance = (elites[0] - result.action.unsqueeze(1)).abs().amax(-1)  # (n_envs, num_elites)
+    assert th.all(distance.min(dim=1).values < 1e-6)
+
+    # MPPI on the same samples refits to the weighted mean, which is far from the plain one here
+    mppi_result = plan_once(mppi, n_envs=3, seed=4)
+    th.testing.assert_close(mppi_result.mean, mppi_mean[0], rtol=0, atol=1e-6)
+    assert (mppi_mean - cem_mean).abs().max() > 0.05
+
+
+def test_cem_executes_an_elite_drawn_uniformly():
+    """With a steep temperature MPPI executes the best elite nearly always; CEM any of them with probability 1/k."""
+    config = dict(horizon=1, iterations=1, num_samples=32, num_elites=4, num_pi_trajs=0, temperature=200.0, discount=0.9)
+    n_envs = 400
+    elites, _ = first_iteration_elites(QuadraticRewardModel(GOAL), MPPIConfig(**config), n_envs, seed=0)
+    counts = {}
+    for planner in ("mppi", "cem"):
+        action = plan_once(MPPIConfig(**config, planner=planner), n_envs, seed=0).action
+        chosen = (elites[0] - action.unsqueeze(1)).abs().amax(-1).argmin(dim=1)  # rank of the executed elite
+        counts[planner] = th.bincount(chosen, minlength=4).float() / n_envs
+    assert counts["mppi"][0] > 0.9
+    # 400 draws of 1/4: standard deviation 0.022 per rank
+    th.testing.assert_close(counts["cem"], th.full((4,), 0.25), rtol=0, atol=0.1)
+
+
+def test_unknown_planner_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"planner='icem'.*'mppi', 'cem'"):
+        MPPIConfig(planner="icem")
+    with pytest.raises(ValueError, match=r"planner='icem'.*'mppi', 'cem'"):
+        TDMPC2("MlpPolicy", "Pendulum-v1", planner="icem", **small_kwargs())
+
+
+def test_planner_setting_reaches_the_policy_and_survives_save_load(tmp_path):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", planner="cem", **small_kwargs())
+    assert model.policy.planner_config.planner == "cem"
+    action, state = model.predict(model.get_env().reset(), deterministic=True)
+    assert action.shape == (1, 1) and state.shape == (1, 3, 1)
+    model.save(tmp_path / "cem")
+    loaded = TDMPC2.load(tmp_path / "cem")
+    assert loaded.planner == "cem" and loaded.policy.planner_config.planner == "cem"
+    assert TDMPC2.load(tmp_path / "cem", planner="mppi").policy.planner_config.planner == "mppi"
+    with pytest.raises(ValueError, match="planner="):
+        TDMPC2.load(tmp_path / "cem", planner="CEM")
