@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
 from sb3_tdmpc.common.precision import reuse_weight_casts
-from sb3_tdmpc.common.world_model import WorldModel
+from sb3_tdmpc.common.world_model import PolicySample, WorldModel
 
 # enc_dim / mlp_dim / latent_dim / num_enc_layers / num_q of the published model sizes (millions of parameters).
 MODEL_SIZES: dict[int, dict[str, int]] = {
@@ -88,8 +88,9 @@ def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, nor
 
 class TDMPC2Policy(BasePolicy):
     """
-    TD-MPC2 policy: a :class:`WorldModel` and MPPI planning over it. ``predict`` plans; the state it returns is the
-    warm-start mean of every environment (n_envs, horizon, action_dim), reset to zeros where ``episode_start`` is true.
+    TD-MPC2 policy: a :class:`WorldModel` and MPPI (or CEM) planning over it. ``predict`` plans (or acts with the policy
+    prior, ``mpc=False``); the state it returns is the warm-start mean of every environment (n_envs, horizon,
+    action_dim), reset to zeros where ``episode_start`` is true.
 
     :param observation_space: observation space (flat Box)
     :param action_space: bounded Box action space
@@ -308,6 +309,17 @@ class TDMPC2Policy(BasePolicy):
             z = self.world_model.encode(self.preprocess(obs))
             return plan(self.world_model, z, warm_start_mean.to(self.device), self.planner_config, explore, generator)
 
+    def act_with_prior(self, obs: PyTorchObs) -> PolicySample:
+        """
+        The policy prior at the observations, without planning (``mpc=False``).
+
+        :param obs: batched observations as tensors on the policy's device
+        :return: a sample of the prior (``.action``, global random stream) and its statistics (``.mean``: tanh of the
+            Gaussian mean); actions in [-1, 1]
+        """
+        with th.no_grad(), reuse_weight_casts():
+            return self.world_model.pi(self.world_model.encode(self.preprocess(obs)))
+
     def initial_state(self, n_envs: int) -> np.ndarray:
         """Warm-start means of ``n_envs`` environments at episode start (zeros)."""
         return np.zeros((n_envs, self.planner_config.horizon, self.world_model.action_dim), dtype=np.float32)
@@ -340,14 +352,19 @@ class TDMPC2Policy(BasePolicy):
         state: np.ndarray | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
+        mpc: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
         """
-        Plan actions with MPPI.
+        Plan actions (MPPI, or CEM), or act with the policy prior.
 
         :param observation: observation(s), single or batched
         :param state: warm-start means returned by the previous call (None at the start)
         :param episode_start: which environments start a new episode (their warm start is reset)
-        :param deterministic: evaluation mode: no exploration noise and a fixed random stream
+        :param deterministic: evaluation mode: no exploration noise and a fixed random stream; without planning, the
+            prior's mean instead of a sample
+        :param mpc: plan (True), or act with the policy prior alone (False: no planning, so no planner time). The
+            ``state`` is checked either way; without planning the returned state is zeros of the same shape (the warm
+            start of a fresh episode, as no plan was made), so callers pass it back unchanged whichever way they act
         :return: actions in the action space's bounds, and the next state (n_envs, horizon, action_dim)
         """
         self.set_training_mode(False)
@@ -358,11 +375,16 @@ class TDMPC2Policy(BasePolicy):
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
         first = next(iter(obs_tensor.values())) if isinstance(obs_tensor, dict) else obs_tensor
         warm_start = self.warm_start_from_state(state, first.shape[0], episode_start)
-        result = self.plan(obs_tensor, warm_start, explore=not deterministic, deterministic=deterministic)
-        actions = self.unscale_action(result.action.cpu().numpy().reshape(-1, *self.action_space.shape))  # type: ignore[misc]
+        if mpc:
+            result = self.plan(obs_tensor, warm_start, explore=not deterministic, deterministic=deterministic)
+            action, next_state = result.action, result.warm_start_mean
+        else:
+            prior = self.act_with_prior(obs_tensor)
+            action, next_state = (prior.mean if deterministic else prior.action), th.zeros_like(warm_start)
+        actions = self.unscale_action(action.cpu().numpy().reshape(-1, *self.action_space.shape))  # type: ignore[misc]
         if not vectorized_env:
             actions = actions.squeeze(axis=0)
-        return actions, result.warm_start_mean.cpu().numpy()
+        return actions, next_state.cpu().numpy()
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         first = next(iter(observation.values())) if isinstance(observation, dict) else observation

@@ -78,6 +78,10 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
     :param planner: "mppi" (TD-MPC2's planner) or "cem": the same sampling, elites and warm start with the elites
         weighted equally, in the refit of mean/std and in the draw of the executed action (see
         :func:`~sb3_tdmpc.common.planner.plan`)
+    :param mpc: act by planning (True, TD-MPC2's default) or with the policy prior alone (False, the official code's
+        ``mpc=False``): after the seed phase, ``learn`` then executes a sample of the prior (its own exploration) and
+        ``predict`` its mean (``deterministic=True``) or a sample, without planning. A plain attribute: set
+        ``model.mpc = False`` on a trained model to evaluate its prior
     :param policy_constraint: TD-M(PC)^2: add ``-beta * log N(pi_sample; planner mean, planner std)`` to the policy loss
     :param prior_coef: TD-M(PC)^2 coefficient; ``beta = prior_coef * action_dim / 61``
     :param constraint_q_scale_threshold: the constraint is active once the Q scale exceeds this value
@@ -142,6 +146,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         min_std: float = 0.05,
         max_std: float = 2.0,
         planner: str = "mppi",
+        mpc: bool = True,
         policy_constraint: bool = False,
         prior_coef: float = 1.0,
         constraint_q_scale_threshold: float = 2.0,
@@ -209,6 +214,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         self.min_std = min_std
         self.max_std = max_std
         self.planner = planner
+        self.mpc = mpc
         self.policy_constraint = policy_constraint
         self.prior_coef = prior_coef
         self.constraint_q_scale_threshold = constraint_q_scale_threshold
@@ -250,6 +256,8 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
                 raise ValueError(f"{name}={value!r}: use 'auto' or a number {expected}.")
         if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
             raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
+        if not isinstance(self.mpc, bool | np.bool_):
+            raise ValueError(f"mpc={self.mpc!r}: use True (plan) or False (act with the policy prior).")
         if not 0 < self.tau <= 1:
             raise ValueError(f"tau={self.tau!r} must be in (0, 1] (the Polyak rate of the target Q heads).")
         self._check_action_noise()
@@ -407,15 +415,17 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """
-        Plan actions with MPPI (see :meth:`TDMPC2Policy.predict`).
+        Plan actions with the model's planner, or act with the policy prior when ``self.mpc`` is False (see
+        :meth:`TDMPC2Policy.predict`).
 
         :param observation: observation(s)
         :param state: warm-start means returned by the previous call (None at the start)
         :param episode_start: which environments start a new episode
-        :param deterministic: evaluation action (no exploration noise, fixed random stream)
+        :param deterministic: evaluation action (no exploration noise, fixed random stream; the prior's mean without
+            planning)
         :return: actions and the next state
         """
-        return self.policy.predict(observation, state, episode_start, deterministic)
+        return self.policy.predict(observation, state, episode_start, deterministic, mpc=self.mpc)
 
     def _sample_action(
         self,
@@ -423,7 +433,11 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         action_noise: ActionNoise | None = None,
         n_envs: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Random actions during the seed phase, then MPPI with exploration noise, carrying the warm start per env."""
+        """
+        Random actions during the seed phase, then planning with exploration noise, carrying the warm start per env;
+        or, when ``self.mpc`` is False, a sample of the policy prior (its own exploration, as the official code's
+        ``act()`` with ``mpc=False``), recorded for TD-M(PC)^2 with the prior's distribution as the planner statistics.
+        """
         if self.num_timesteps < learning_starts:
             buffer_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
             self._last_planner_stats = None
@@ -431,12 +445,20 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             start = time.perf_counter()
             obs_tensor, _ = self.policy.obs_to_tensor(self._last_obs)  # type: ignore[arg-type]
             self.policy.set_training_mode(False)
-            warm_start = self.policy.warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
-            result = self.policy.plan(obs_tensor, warm_start, explore=True)
-            buffer_action = result.action.cpu().numpy().reshape(n_envs, *self.action_space.shape)
-            self._warm_start_mean = result.warm_start_mean.cpu().numpy()
-            self._last_planner_stats = (result.mean.cpu().numpy(), result.std.cpu().numpy())
-            self._plan_times_ms.append(1000 * (time.perf_counter() - start))
+            if self.mpc:
+                warm_start = self.policy.warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
+                result = self.policy.plan(obs_tensor, warm_start, explore=True)
+                action, action_mean, action_std = result.action, result.mean, result.std
+                self._warm_start_mean = result.warm_start_mean.cpu().numpy()
+                self._plan_times_ms.append(1000 * (time.perf_counter() - start))
+            else:
+                prior = self.policy.act_with_prior(obs_tensor)
+                action, action_mean = prior.action, prior.mean
+                # The prior's Gaussian std, bounded like the planner's, stands in for the planner's std.
+                action_std = prior.log_std.exp().clamp(self.min_std, self.max_std)
+                self._warm_start_mean = None  # no plan to continue: planning again starts as at an episode start
+            buffer_action = action.cpu().numpy().reshape(n_envs, *self.action_space.shape)
+            self._last_planner_stats = (action_mean.cpu().numpy(), action_std.cpu().numpy())
         if action_noise is not None:
             buffer_action = np.clip(buffer_action + action_noise(), -1, 1)
         return self.policy.unscale_action(buffer_action), buffer_action
