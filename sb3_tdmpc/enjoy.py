@@ -5,16 +5,52 @@ Every zoo flag works as in ``python -m rl_zoo3.enjoy``; the defaults differ: ``-
 (the folder ``sb3_tdmpc.train`` writes to). TDMPC2 plans with MPPI at every step; ``enjoy`` passes the planner's
 warm start through ``predict``'s ``state`` like an LSTM state.
 
+One flag is added to the zoo's: ``-params key:value ...`` (``--hyperparams``, values evaluated as by ``train``'s
+``-params``) changes attributes of the loaded model, passed to its ``load``: ``-params mpc:False`` evaluates TDMPC2's
+policy prior without planning, ``-params planner:"'cem'"`` plans with CEM.
+
 Example (``MUJOCO_GL=egl`` on a headless machine)::
 
     python -m sb3_tdmpc.enjoy --algo tdmpc2 --env dmc/walker-walk-v0 --no-render -n 1000
+    python -m sb3_tdmpc.enjoy --algo tdmpc2 --env dmc/walker-walk-v0 --no-render -n 1000 -params mpc:False
 """
 
+import argparse
 import sys
+from typing import Any
 
 from rl_zoo3.enjoy import enjoy
+from rl_zoo3.utils import ALGOS, StoreDict
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_tdmpc.zoo import zoo_argv
+
+
+def split_load_overrides(argv: list[str]) -> tuple[list[str], dict[str, Any]]:
+    """
+    Take ``-params key:value ...`` out of an enjoy command line (the zoo's ``enjoy`` has no such flag).
+
+    :param argv: command line arguments without the program name
+    :return: the other arguments, in their order, and the attributes to set on the loaded model
+    """
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("-params", "--hyperparams", nargs="+", action=StoreDict, default={})
+    known, others = parser.parse_known_args(argv)
+    return others, known.hyperparams
+
+
+def with_load_overrides(algorithm: type[BaseAlgorithm], overrides: dict[str, Any]) -> type[BaseAlgorithm]:
+    """
+    :param algorithm: an SB3 algorithm class
+    :param overrides: keyword arguments for its ``load`` (attributes of the loaded model)
+    :return: a subclass of ``algorithm`` whose ``load`` passes ``overrides`` (over the caller's keyword arguments) to
+        ``algorithm.load``, for the zoo's ``enjoy`` that calls ``ALGOS[algo].load``
+    """
+
+    def load(*args: Any, **kwargs: Any) -> BaseAlgorithm:
+        return algorithm.load(*args, **{**kwargs, **overrides})
+
+    return type(algorithm.__name__, (algorithm,), {"load": staticmethod(load)})
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -22,6 +58,13 @@ def main(argv: list[str] | None = None) -> None:
     :param argv: command line arguments without the program name (default: ``sys.argv[1:]``)
     """
     arguments = zoo_argv(sys.argv[1:] if argv is None else argv, conf=False, folder="logs")
+    arguments, load_overrides = split_load_overrides(arguments)
+    if load_overrides:
+        algo_parser = argparse.ArgumentParser(add_help=False)
+        algo_parser.add_argument("--algo")
+        algo = algo_parser.parse_known_args(arguments)[0].algo
+        print(f"Loading the {algo} model with {load_overrides}")
+        ALGOS[algo] = with_load_overrides(ALGOS[algo], load_overrides)
     sys.argv = [sys.argv[0], *arguments]
     enjoy()
 

@@ -21,7 +21,9 @@ import pytest
 import yaml
 
 import sb3_tdmpc
+from sb3_tdmpc.enjoy import split_load_overrides, with_load_overrides
 from sb3_tdmpc.zoo import HYPERPARAMS_DIR, convert_tdmpc2_params, packaged_conf_file, sample_tdmpc2_params, zoo_argv
+from tests.conftest import small_kwargs
 
 REPO_ROOT = Path(__file__).parent.parent
 PAPER_RESULTS = Path(sb3_tdmpc.__file__).parent / "data" / "paper_results"
@@ -214,6 +216,26 @@ def test_enjoy(tmp_path: Path, algo: str):
     train("--algo", algo, "--env", "Pendulum-v1", "-f", "logs", "-n", "100", "--eval-freq", "-1", *TINY[algo], cwd=tmp_path)
     result = run_module("sb3_tdmpc.enjoy", "--algo", algo, "--env", "Pendulum-v1", "--no-render", "-n", "250", cwd=tmp_path)
     assert f"Loading logs/{algo}/Pendulum-v1_1/Pendulum-v1.zip" in result.stdout
+    assert "Episode Reward" in result.stdout
+
+
+def test_enjoy_load_overrides(tmp_path: Path):
+    """enjoy's -params: attributes of the loaded model, e.g. the policy prior without planning, or CEM."""
+    arguments = ["--env", "Pendulum-v1", "-params", "mpc:False", "planner:'cem'", "--no-render", "-n", "5", "-P"]
+    others, overrides = split_load_overrides(arguments)
+    assert others == ["--env", "Pendulum-v1", "--no-render", "-n", "5", "-P"]
+    assert overrides == {"mpc": False, "planner": "cem"}
+    assert split_load_overrides(["--env", "Pendulum-v1"]) == (["--env", "Pendulum-v1"], {})
+    sb3_tdmpc.TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs()).save(tmp_path / "model")
+    loaded = with_load_overrides(sb3_tdmpc.TDMPC2, overrides).load(tmp_path / "model", device="cpu")
+    assert type(loaded) is sb3_tdmpc.TDMPC2
+    assert loaded.mpc is False and loaded.policy.planner_config.planner == "cem"
+
+    train("--env", "Pendulum-v1", "-f", "logs", "-n", "60", "--eval-freq", "-1", *TDMPC2_TINY, cwd=tmp_path)
+    result = run_module(
+        "sb3_tdmpc.enjoy", "--env", "Pendulum-v1", "--no-render", "-n", "210", "-params", "mpc:False", cwd=tmp_path
+    )
+    assert "Loading the tdmpc2 model with {'mpc': False}" in result.stdout
     assert "Episode Reward" in result.stdout
 
 
