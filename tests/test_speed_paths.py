@@ -68,6 +68,17 @@ def test_simnorm_matches_grouped_softmax(group, far_apart):
     th.testing.assert_close(fast_x.grad.double(), reference_x.grad, rtol=1e-5, atol=1e-6)
 
 
+def test_traces_use_the_plain_ops():
+    """A trace (TorchScript, ONNX) must not freeze what the fast paths decide on the host (SimNorm's shift test)."""
+    th.manual_seed(0)
+    traced_simnorm = th.jit.trace(lambda x: simnorm(x, 8), (th.randn(2, 16),))
+    traced_mish = th.jit.trace(mish, (th.randn(2, 16),))
+    far_apart = th.randn(2, 16) * 200  # traced on values where the eager path skips the max subtraction
+    th.testing.assert_close(traced_simnorm(far_apart), F.softmax(far_apart.view(2, 2, 8), dim=-1).view(2, 16))
+    th.testing.assert_close(traced_mish(far_apart), F.mish(far_apart))
+    assert "mish" in traced_mish.graph.str() and "softmax" in traced_simnorm.graph.str()
+
+
 def test_select_members_view_equals_index_select():
     param = th.randn(5, 7, 3)
     for first in range(5):

@@ -15,6 +15,15 @@ from sb3_tdmpc.common.precision import cast_weight
 # explicit backward formulas that keep autograd from saving every intermediate.
 
 
+def plain_ops() -> bool:
+    """
+    Whether the plain PyTorch ops must be used instead of the fast eager paths below: inside ``torch.compile`` and
+    ``torch.export`` (the compiler fuses the plain ops) and inside a trace (``torch.jit.trace``, TorchScript-based ONNX
+    export), which would freeze the values the eager paths read on the host (``.item()``) into the graph.
+    """
+    return th.compiler.is_compiling() or th.jit.is_tracing()
+
+
 def _mish_denominator(x: th.Tensor) -> th.Tensor:
     """
     ``g = 1 + e^x + e^2x / 2``, so that ``tanh(softplus(x)) = 1 - 1 / g`` (since ``(1 + e^x)^2 + 1 = 2 g``); three
@@ -54,8 +63,8 @@ def mish(x: th.Tensor) -> th.Tensor:
     :param x: any tensor
     :return: tensor of the same shape
     """
-    if th.compiler.is_compiling():
-        return F.mish(x)  # torch.compile fuses the plain formula into one loop
+    if plain_ops():
+        return F.mish(x)
     if x.requires_grad and th.is_grad_enabled():
         return _MishFunction.apply(x)
     g = _mish_denominator(x)
@@ -114,13 +123,13 @@ def simnorm(x: th.Tensor, simnorm_dim: int) -> th.Tensor:
     Softmax over each group of ``simnorm_dim`` consecutive features, equal to
     ``F.softmax(x.view(..., -1, simnorm_dim), dim=-1)`` within float rounding. On CPU it is computed by
     :func:`_group_softmax`, several times faster for small groups than one short softmax per group; on other devices
-    (and inside ``torch.compile``) it is ``F.softmax``.
+    (and inside ``torch.compile``, ``torch.export`` and traces, see :func:`plain_ops`) it is ``F.softmax``.
 
     :param x: (..., features), features a multiple of ``simnorm_dim``
     :return: tensor of the same shape
     """
     groups = x.reshape(*x.shape[:-1], -1, simnorm_dim)
-    if x.device.type != "cpu" or th.compiler.is_compiling():
+    if x.device.type != "cpu" or plain_ops():
         return F.softmax(groups, dim=-1).view(x.shape)
     if x.requires_grad and th.is_grad_enabled():
         return _GroupSoftmaxFunction.apply(groups).view(x.shape)
@@ -176,7 +185,7 @@ def dropout(x: th.Tensor, p: float, training: bool) -> th.Tensor:
     """
     if not training or p == 0:
         return x
-    if x.device.type != "cpu" or p > 0.05 or th.compiler.is_compiling():
+    if x.device.type != "cpu" or p > 0.05 or plain_ops():
         return F.dropout(x, p, training)
     mask = th.full(x.shape, 1 / (1 - p), dtype=x.dtype, device=x.device)
     mask.view(-1).index_fill_(0, _dropped_positions(x.numel(), p), 0.0)
