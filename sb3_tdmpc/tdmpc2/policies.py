@@ -1,5 +1,6 @@
 """TD-MPC2 policies: the world model plus MPPI planning behind SB3's ``predict`` interface."""
 
+import copy
 import dataclasses
 from typing import Any, ClassVar
 
@@ -10,8 +11,11 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.vec_env import VecNormalize
+from torch import nn
 
 from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
+from sb3_tdmpc.common.layers import set_matmul_dtype
 from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
 from sb3_tdmpc.common.precision import reuse_weight_casts
 from sb3_tdmpc.common.world_model import PolicySample, WorldModel
@@ -84,6 +88,85 @@ def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, nor
         columns = zip(flat.long().unbind(-1), space.nvec.reshape(-1), space.start.reshape(-1), strict=True)
         return th.cat([F.one_hot(column - int(start), num_classes=int(n)) for column, n, start in columns], -1).float()
     return flat.float()
+
+
+class ObservationNormalization(nn.Module):
+    """
+    VecNormalize's observation normalisation ``clip((obs - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)``, with
+    the running statistics it had when this module was made (computed in float32; VecNormalize uses float64).
+
+    :param mean: running mean of the observations (``obs_rms.mean``)
+    :param var: running variance (``obs_rms.var``)
+    :param epsilon: VecNormalize's ``epsilon``
+    :param clip_obs: VecNormalize's ``clip_obs``
+    """
+
+    def __init__(self, mean: np.ndarray, var: np.ndarray, epsilon: float, clip_obs: float):
+        super().__init__()
+        self.register_buffer("mean", th.as_tensor(mean, dtype=th.float32))
+        self.register_buffer("std", th.as_tensor(np.sqrt(var + epsilon), dtype=th.float32))
+        self.clip_obs = float(clip_obs)
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        return ((obs.float() - self.mean) / self.std).clamp(-self.clip_obs, self.clip_obs)
+
+
+class PriorActor(nn.Module):
+    """
+    The policy prior of a TD-MPC2 policy as a self-contained actor, to deploy a trained model without planning: what
+    ``predict(obs, deterministic=True)`` computes with ``mpc=False``. A batch of observations, as the env gives them
+    (images channel-first, as the policy's observation space), goes through VecNormalize's observation normalisation
+    (when one is given), SB3's preprocessing, the encoder and the policy prior; the action is the tanh of the prior's
+    Gaussian mean, rescaled to the Box bounds, shape (batch, *action_shape).
+
+    It holds float32 copies of the encoder and of the policy prior (training the model further does not change it) and
+    always computes in float32, whatever the model's ``precision``. In a trace (``torch.jit.trace``, ONNX export) the
+    plain PyTorch ops replace the CPU fast paths of Mish and SimNorm (same values within float rounding).
+
+    :param policy: the trained policy
+    :param vec_normalize: the VecNormalize the model was trained with (its observation statistics at this time are
+        copied into the module), or None when the observations were not normalised
+    """
+
+    def __init__(self, policy: "TDMPC2Policy", vec_normalize: VecNormalize | None = None):
+        super().__init__()
+        self.observation_space = policy.observation_space
+        self.normalize_images = policy.normalize_images
+        self.encoder = copy.deepcopy(policy.world_model.encoder)
+        self.policy_prior = copy.deepcopy(policy.world_model.policy_prior)
+        for network in (self.encoder, self.policy_prior):
+            set_matmul_dtype(network, th.float32)
+        self.obs_normalizations = nn.ModuleDict()
+        if vec_normalize is not None and vec_normalize.norm_obs:
+            statistics = vec_normalize.obs_rms if isinstance(vec_normalize.obs_rms, dict) else {"obs": vec_normalize.obs_rms}
+            for key, rms in statistics.items():
+                self.obs_normalizations[key] = ObservationNormalization(
+                    rms.mean, rms.var, vec_normalize.epsilon, vec_normalize.clip_obs
+                )
+        action_space = policy.action_space
+        self.action_shape = tuple(action_space.shape)  # type: ignore[arg-type]
+        self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32).flatten())  # type: ignore[attr-defined]
+        self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32).flatten())  # type: ignore[attr-defined]
+        self.float().eval().requires_grad_(False)
+
+    def _preprocess(self, obs: th.Tensor, key: str) -> th.Tensor:
+        normalization = self.obs_normalizations[key] if key in self.obs_normalizations else None
+        obs = obs if normalization is None else normalization(obs)
+        space = self.observation_space[key] if isinstance(self.observation_space, spaces.Dict) else self.observation_space
+        return preprocess_entry(obs, space, leading_dims=1, normalize_images=self.normalize_images)
+
+    def forward(self, observation: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """
+        :param observation: a batch of observations (batch, *obs_shape), or a dict of them for Dict spaces
+        :return: actions in the Box bounds (batch, *action_shape), float32
+        """
+        if isinstance(observation, dict):
+            obs: PyTorchObs = {key: self._preprocess(value, key) for key, value in observation.items()}
+        else:
+            obs = self._preprocess(observation, "obs")
+        gaussian_mean, _ = self.policy_prior(self.encoder(obs)).chunk(2, dim=-1)
+        action = self.action_low + 0.5 * (th.tanh(gaussian_mean) + 1) * (self.action_high - self.action_low)
+        return action.unflatten(-1, self.action_shape)
 
 
 class TDMPC2Policy(BasePolicy):
@@ -319,6 +402,19 @@ class TDMPC2Policy(BasePolicy):
         """
         with th.no_grad(), reuse_weight_casts():
             return self.world_model.pi(self.world_model.encode(self.preprocess(obs)))
+
+    def make_actor(self, vec_normalize: VecNormalize | None = None, device: th.device | str = "cpu") -> PriorActor:
+        """
+        The policy prior as a small self-contained ``torch.nn.Module`` for deployment (:class:`PriorActor`): raw
+        observations to actions in the Box bounds with the prior's mean, float32, no planning. Export it with
+        :func:`sb3_tdmpc.export.export_torchscript` or :func:`sb3_tdmpc.export.export_onnx`.
+
+        :param vec_normalize: the VecNormalize the model was trained with, whose observation normalisation the module
+            applies (None: observations are used as they are)
+        :param device: device of the module
+        :return: the actor, in eval mode, without gradients
+        """
+        return PriorActor(self, vec_normalize).to(device)
 
     def initial_state(self, n_envs: int) -> np.ndarray:
         """Warm-start means of ``n_envs`` environments at episode start (zeros)."""
