@@ -125,7 +125,7 @@ def export_onnx(
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawTextHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algo", default="tdmpc2", choices=["tdmpc2"], help="Algorithm of the run")
     parser.add_argument("--env", required=True, help="Environment id of the run")
     parser.add_argument("-f", "--folder", default="logs", help="Log folder of the runs (the zoo's layout)")
