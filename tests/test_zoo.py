@@ -231,7 +231,10 @@ def test_enjoy_load_overrides(tmp_path: Path):
     assert type(loaded) is sb3_tdmpc.TDMPC2
     assert loaded.mpc is False and loaded.policy.planner_config.planner == "cem"
 
-    train("--env", "Pendulum-v1", "-f", "logs", "-n", "60", "--eval-freq", "-1", *TDMPC2_TINY, cwd=tmp_path)
+    # train's -params reach the constructor (planner), enjoy's the loaded model (mpc)
+    train("--env", "Pendulum-v1", "-f", "logs", "-n", "60", "--eval-freq", "-1", *TDMPC2_TINY, "planner:'cem'", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_1"
+    assert sb3_tdmpc.TDMPC2.load(run / "Pendulum-v1.zip").policy.planner_config.planner == "cem"
     result = run_module(
         "sb3_tdmpc.enjoy", "--env", "Pendulum-v1", "--no-render", "-n", "210", "-params", "mpc:False", cwd=tmp_path
     )
