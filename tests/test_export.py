@@ -118,8 +118,18 @@ def test_vec_normalize_statistics_inside_the_module(tmp_path):
 def test_dict_observations(tmp_path):
     model = randomized(TDMPC2("MultiInputPolicy", DictObsEnv(), gamma=0.99, **small_kwargs()))
     rng = np.random.default_rng(3)
-    obs = {key: rng.normal(size=(4, 2)).astype(np.float32) for key in ("position", "goal")}
+    obs = {key: rng.normal(0, 3, size=(4, 2)).astype(np.float32) for key in ("position", "goal")}
     expected = prior_predict(model, obs)
+    # a VecNormalize of one of the keys: only that entry is normalised inside the module
+    venv = VecNormalize(DummyVecEnv([DictObsEnv]), norm_obs_keys=["position"], clip_obs=1.0)
+    venv.reset()
+    for _ in range(30):
+        venv.step(np.array([venv.action_space.sample()]))
+    actor = model.policy.make_actor(vec_normalize=venv)
+    assert list(actor.obs_normalizations) == ["position"]
+    actions = actor({key: th.as_tensor(value) for key, value in obs.items()}).numpy()
+    np.testing.assert_allclose(actions, prior_predict(model, venv.normalize_obs(obs)), rtol=0, atol=1e-5)
+    assert not np.allclose(actions, expected, atol=1e-3)
     export_torchscript(model, tmp_path / "actor.pt")
     loaded = th.jit.load(str(tmp_path / "actor.pt"))
     np.testing.assert_allclose(loaded({k: th.as_tensor(v) for k, v in obs.items()}).numpy(), expected, rtol=0, atol=1e-5)
