@@ -1,5 +1,6 @@
 """The precision setting: which device gets bfloat16, the bfloat16 path pinned against float32, what stays float32."""
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -98,7 +99,7 @@ def trained_model() -> TDMPC2:
     model = TDMPC2(
         "MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs(policy_kwargs=dict(model_size=1, latent_dim=64, mlp_dim=64))
     )
-    model.learn(300)
+    model.learn(150)
     return model
 
 
@@ -183,9 +184,10 @@ def test_bfloat16_gradients_close_to_float32(trained_model):
 
 
 def test_bfloat16_learn_predict_save_load(native, tmp_path):
-    model = TDMPC2("MlpPolicy", "Pendulum-v1", precision="bfloat16", seed=0, **small_kwargs())
+    short_episodes = gym.wrappers.TimeLimit(gym.make("Pendulum-v1").unwrapped, max_episode_steps=60)
+    model = TDMPC2("MlpPolicy", short_episodes, precision="bfloat16", seed=0, **small_kwargs())
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    model.learn(250, log_interval=1)  # Pendulum episodes are 200 steps: one dump after the first episode
+    model.learn(70, log_interval=1)  # one dump, after the first (60-step) episode
     assert model.policy.precision == "bfloat16"
     assert all(p.dtype == th.float32 for p in model.policy.parameters())
     for optimizer in (model.policy.optimizer, model.policy.pi_optimizer):

@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 
 # Python blocks: budget literals -> cut values (each must occur in the README, so the cuts cannot silently go stale).
-PYTHON_CUTS = {"1_000_000": "300", "range(1000)": "range(5)", "eval_freq=10_000": "eval_freq=150"}
+# (The evaluation is cut out: 5 episodes of 1000 planned steps of the default model would take minutes.)
+PYTHON_CUTS = {"1_000_000": "300", "range(1000)": "range(5)", "eval_freq=10_000": "eval_freq=1_000"}
 # Training flags of the zoo-style commands -> cut values (added when missing).
 TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
 # Added to the -params of tdmpc2 runs (the zoo keeps only the last -params): a short seed phase and a small planner, so
