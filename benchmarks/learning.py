@@ -30,9 +30,13 @@ RESULTS_DIR = Path(__file__).parent / "results"
 
 
 def training_time_s(run_dir: Path) -> float:
-    """Seconds from the start of a zoo run to its last finished training episode (``t`` column of the monitor file)."""
+    """
+    Seconds from the start of a zoo run to its last finished training episode (``t`` column of the monitor file);
+    NaN when no episode finished (a budget shorter than one episode).
+    """
     monitor = next(run_dir.glob("*monitor.csv"))
-    return float(np.loadtxt(monitor, delimiter=",", skiprows=2, usecols=2, ndmin=1)[-1])
+    times = np.loadtxt(monitor, delimiter=",", skiprows=2, usecols=2, ndmin=1)
+    return float(times[-1]) if times.size else float("nan")
 
 
 def with_precision(train_args: str, precision: str) -> str:
