@@ -22,9 +22,9 @@ README = ROOT / "README.md"
 PYTHON_CUTS = {"1_000_000": "300", "range(1000)": "range(5)", "eval_freq=10_000": "eval_freq=1_000"}
 # Training flags of the zoo-style commands -> cut values (added when missing).
 TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
-# Added to the -params of tdmpc2 runs (the zoo keeps only the last -params): a short seed phase and a small planner, so
-# that evaluations of 500- or 1000-step episodes take seconds.
-TDMPC2_BUDGET = "learning_starts:20 num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1"
+# Added to the -params of tdmpc2 runs (the zoo keeps only the last -params): a short seed phase, small batches and a
+# small planner, so that evaluations of 500- or 1000-step episodes take seconds.
+TDMPC2_BUDGET = "learning_starts:20 batch_size:32 num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1"
 
 
 def blocks(language: str) -> list[str]:
