@@ -88,7 +88,7 @@ def test_buffer_too_small_for_a_window():
         (dict(tau=0.0), r"tau=0.0 must be in \(0, 1\]"),
         (dict(tau=2.0), r"tau=2.0"),
         (dict(temperature=0.0), r"temperature=0.0 must be > 0"),
-        (dict(learning_starts=-1), r"learning_starts=-1: use 'auto' or a number an integer >= 0"),
+        (dict(learning_starts=-1), r"learning_starts=-1: use 'auto' or an integer >= 0"),
         (dict(learning_starts=2.5), r"learning_starts=2.5"),
         (dict(iterations=0), r"iterations=0"),
         (dict(horizon=2.5), r"horizon=2.5 must be an integer"),

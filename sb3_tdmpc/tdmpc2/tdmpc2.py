@@ -244,8 +244,8 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer) or self.horizon < 1:
             raise ValueError(f"horizon={self.horizon!r} must be an integer >= 1.")
         ranges = {
-            "gamma": (self.gamma_setting, "in (0, 1]", lambda v: 0 < v <= 1),
-            "rho": (self.rho_setting, "in (0, 1]", lambda v: 0 < v <= 1),
+            "gamma": (self.gamma_setting, "a number in (0, 1]", lambda v: 0 < v <= 1),
+            "rho": (self.rho_setting, "a number in (0, 1]", lambda v: 0 < v <= 1),
             "learning_starts": (self.learning_starts_setting, "an integer >= 0", lambda v: v >= 0 and float(v).is_integer()),
             "iterations": (self.iterations_setting, "an integer >= 1", lambda v: v >= 1 and float(v).is_integer()),
         }
@@ -253,7 +253,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
             if value == "auto":
                 continue
             if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not valid(value):
-                raise ValueError(f"{name}={value!r}: use 'auto' or a number {expected}.")
+                raise ValueError(f"{name}={value!r}: use 'auto' or {expected}.")
         if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
             raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
         if not isinstance(self.mpc, bool | np.bool_):
@@ -329,8 +329,9 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         )
 
     def _setup_model(self) -> None:
-        if "seed_updates_done" in self.__dict__:  # a model saved before the burst was resumable
+        if "seed_updates_done" in self.__dict__:  # a model saved by an earlier version (no resumable burst, fixed rho)
             self.seed_updates_completed = self.learning_starts if self.__dict__.pop("seed_updates_done") else 0
+            self.rho_setting = self.rho
         self._check_settings()
         self._resolve_settings()
         planner_config = self.planner_config()  # validates the planning settings before anything is built
