@@ -83,11 +83,18 @@ def test_replay_buffer_round_trip(tmp_path, policy, make_env, extra):
     np.testing.assert_equal(buffer_state(fresh.replay_buffer), saved)
     assert (fresh.replay_buffer.pos, fresh.replay_buffer.full) == (10, True)
 
-    # truncate_last_traj=True (the default): the newest transition becomes a time-limit end, nothing else changes
+    # truncate_last_traj=True (the default): loaded as saved (as SB3 does); the next learn() resets the env and first
+    # makes the newest transition a time-limit end, so that no window joins it to the new episode
+    fresh.learn(1)
     fresh.load_replay_buffer(tmp_path / "buffer.pkl")
-    truncated = copy.deepcopy(saved)
-    truncated["dones"][row] = truncated["timeouts"][row] = 1.0
-    np.testing.assert_equal(buffer_state(fresh.replay_buffer), truncated)
+    np.testing.assert_equal(buffer_state(fresh.replay_buffer), saved)
+    assert fresh._last_obs is None
+    fresh.learn(1, reset_num_timesteps=False)
+    buffer = fresh.replay_buffer
+    assert buffer.dones[row, 0] == buffer.timeouts[row, 0] == 1.0
+    assert buffer.pos == row + 2 and buffer.segment_lengths[row + 1, 0] == 1  # the new episode starts a new segment
+    untouched = [r for r in range(buffer.buffer_size) if r not in (row, row + 1)]
+    np.testing.assert_equal(buffer.dones[untouched], saved["dones"][untouched])
 
 
 @pytest.mark.parametrize("error", [KeyboardInterrupt(), OSError(28, "No space left on device")])
@@ -288,4 +295,4 @@ def test_compatible_buffer_of_another_size_is_loaded(small_model, tmp_path):
     loaded = small_model.replay_buffer
     assert type(loaded) is SequenceReplayBuffer and loaded.buffer_size == 100 and loaded.random_action_std == 0.5
     np.testing.assert_array_equal(loaded.observations[0], np.ones((1, 3)))
-    assert loaded.dones[0, 0] == loaded.timeouts[0, 0] == 1.0  # truncate_last_traj=True
+    assert loaded.dones[0, 0] == loaded.timeouts[0, 0] == 0.0  # loaded as saved; learn() truncates it

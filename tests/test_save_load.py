@@ -104,7 +104,7 @@ def test_load_applies_the_overrides_of_auto_settings(trained):
     assert (loaded.gamma, loaded.rho, loaded.learning_starts, loaded.episodic, loaded.iterations) == (0.9, 0.6, 7, False, 3)
     assert loaded.policy.planner_config.discount == 0.9 and loaded.policy.planner_config.iterations == 3
     # episodic changes the networks (a termination head): a clear error instead of a state-dict dump alone
-    with pytest.raises(ValueError, match=r"do not fit this model's networks.*termination head: True"):
+    with pytest.raises(RuntimeError, match=r"do not fit this model's networks.*termination head: True"):
         TDMPC2.load(path, episodic=True)
     # and they are resolved again from the env when set back to "auto"
     again = TDMPC2.load(path, env=make_vec_env("Pendulum-v1"), gamma="auto", rho="auto")

@@ -180,6 +180,7 @@ class ReplayIOMixin:
     n_envs: int
     device: th.device
     verbose: int
+    _last_obs: Any
 
     def save(
         self,
@@ -221,9 +222,10 @@ class ReplayIOMixin:
         loaded buffer.
 
         :param path: Path to the pickled replay buffer (``.pkl`` is tried when the path does not exist).
-        :param truncate_last_traj: If ``True``, the last stored transition of every env is taken as an episode end
-            (a time-limit end unless it terminated), so that transitions collected next never form a window with it.
-            If ``False``, the next transitions are assumed to continue the same episodes.
+        :param truncate_last_traj: If ``True``, the last stored episodes are taken as finished: the buffer is loaded
+            as saved (as SB3 does), and the next ``learn()`` resets the env and marks the newest stored transitions as
+            time-limit ends before it adds any, so that no window joins them to the new episodes. If ``False``, the
+            next transitions are assumed to continue the same episodes (the env is not reset).
         """
         buffer = load_from_pkl(path, self.verbose)
         problems = replay_buffer_incompatibilities(
@@ -238,6 +240,7 @@ class ReplayIOMixin:
         # What SB3's load_replay_buffer does for such a buffer (its other steps are for pre-2.1 and HER buffers);
         # calling it would unpickle the file a second time.
         buffer.device = self.device
-        if truncate_last_traj:
-            buffer.truncate_last_episodes()
         self.replay_buffer = buffer
+        if truncate_last_traj:
+            # learn() then resets the env and truncates the stored episodes (see the algorithm's _setup_learn).
+            self._last_obs = None

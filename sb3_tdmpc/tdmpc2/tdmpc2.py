@@ -741,7 +741,7 @@ class TDMPC2(ReplayIOMixin, OffPolicyAlgorithm):
         except RuntimeError as error:
             if "state_dict" not in str(error):
                 raise
-            raise ValueError(
+            raise RuntimeError(
                 f"The saved parameters do not fit this model's networks: the architecture is set by policy_kwargs and "
                 f"by episodic (termination head: {self.episodic}), which must be those the parameters were saved with "
                 f"(do not override them in load()).\n{error}"
