@@ -12,7 +12,6 @@ from sb3_tdmpc.common.distributional import soft_ce, symexp, symlog, two_hot, tw
 from sb3_tdmpc.common.env_util import discount_from_episode_length
 from sb3_tdmpc.common.layers import QEnsemble, SimNorm
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
-from sb3_tdmpc.common.world_model import PolicySample
 from tests.conftest import small_kwargs
 
 BINS = th.linspace(-10, 10, 101)
@@ -158,20 +157,17 @@ class QuadraticRewardModel:
     def __init__(self, goal: th.Tensor):
         self.goal = goal
         self.action_dim = goal.shape[-1]
-        self.bins = BINS
 
-    def reward(self, z, a):
-        r = -((a - self.goal) ** 2).sum(-1, keepdim=True)
-        return th.log(two_hot(r, 101, -10, 10) + 1e-12)
+    def predicted_reward(self, z, a):
+        return -((a - self.goal) ** 2).sum(-1, keepdim=True)
 
     def next(self, z, a):
         return z
 
-    def pi(self, z, generator=None):
-        action = th.zeros(*z.shape[:-1], self.action_dim)
-        return PolicySample(action, action, action, action[..., :1], action[..., :1])
+    def policy_action(self, z, generator=None):
+        return th.zeros(*z.shape[:-1], self.action_dim)
 
-    def Q(self, z, a, return_type="avg", generator=None):
+    def terminal_value(self, z, generator=None):
         return th.zeros(*z.shape[:-1], 1)
 
 

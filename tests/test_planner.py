@@ -97,3 +97,38 @@ def test_planner_setting_reaches_the_policy_and_survives_save_load(tmp_path):
     assert TDMPC2.load(tmp_path / "cem", planner="mppi").policy.planner_config.planner == "mppi"
     with pytest.raises(ValueError, match="planner="):
         TDMPC2.load(tmp_path / "cem", planner="CEM")
+
+
+def test_momentum_mixes_the_previous_mean_into_the_refit():
+    """TD-MPC's refit: mean <- momentum * mean + (1 - momentum) * elite_mean; the std stays the elites' own."""
+    config = dict(horizon=3, iterations=1, num_samples=64, num_elites=8, num_pi_trajs=0, temperature=2.0, discount=0.9)
+    elites, elite_value = first_iteration_elites(QuadraticRewardModel(GOAL), MPPIConfig(**config), n_envs=2, seed=3)
+    weight = F.softmax(2.0 * elite_value, dim=1)[None, :, :, None]
+    elite_mean = (weight * elites).sum(dim=2)
+    elite_std = (weight * (elites - elite_mean.unsqueeze(2)).pow(2)).sum(dim=2).sqrt().clamp(0.05, 2.0)
+    # the first refit mixes in the warm start (zeros here): 0.1 * 0 + 0.9 * elite_mean
+    result = plan_once(MPPIConfig(**config, momentum=0.1), n_envs=2, seed=3)
+    th.testing.assert_close(result.mean, 0.9 * elite_mean[0], rtol=0, atol=1e-6)
+    th.testing.assert_close(result.std, elite_std[0], rtol=0, atol=1e-6)
+    th.testing.assert_close(result.warm_start_mean[:, :-1], 0.9 * elite_mean[1:].transpose(0, 1), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="momentum=1"):
+        MPPIConfig(momentum=1.0)
+
+
+def test_horizon_and_min_std_given_per_call():
+    """A shorter horizon plans on the warm start's first steps and keeps the state's length; min_std floors the std."""
+    config = MPPIConfig(horizon=4, iterations=3, num_samples=32, num_elites=4, num_pi_trajs=2, discount=0.9)
+    short = MPPIConfig(horizon=2, iterations=3, num_samples=32, num_elites=4, num_pi_trajs=2, discount=0.9, min_std=0.4)
+    model = QuadraticRewardModel(GOAL)
+    warm_start = th.rand(3, 4, 2, generator=th.Generator().manual_seed(0)) * 2 - 1
+    result = plan(model, th.zeros(3, 4), warm_start, config, True, th.Generator().manual_seed(5), horizon=2, min_std=0.4)
+    reference = plan(model, th.zeros(3, 4), warm_start[:, :2], short, True, th.Generator().manual_seed(5))
+    for name in ("action", "mean", "std"):
+        th.testing.assert_close(getattr(result, name), getattr(reference, name), rtol=0, atol=0, msg=name)
+    assert result.warm_start_mean.shape == (3, 4, 2)
+    th.testing.assert_close(result.warm_start_mean[:, :1], reference.warm_start_mean[:, :1], rtol=0, atol=0)
+    assert th.all(result.warm_start_mean[:, 1:] == 0)
+    # the quadratic reward makes the elites agree, so the std sits at the floor given for this call
+    assert th.all(result.std >= 0.4) and th.allclose(result.std, th.full_like(result.std, 0.4))
+    with pytest.raises(ValueError, match="horizon=5"):
+        plan(model, th.zeros(3, 4), warm_start, config, False, horizon=5)

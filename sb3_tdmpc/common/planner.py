@@ -1,13 +1,15 @@
-"""MPPI (or CEM) planning in the latent space of a TD-MPC2 world model (all environments in one batched call)."""
+"""
+MPPI (or CEM) planning in the latent space of a world model (all environments in one batched call), for both
+TD-MPC2 (:class:`~sb3_tdmpc.common.world_model.WorldModel`) and TD-MPC (:class:`~sb3_tdmpc.tdmpc.policies.TOLD`):
+the planner only needs the small :class:`PlanningModel` interface, and TD-MPC's additions (momentum on the mean, a
+horizon and a std floor that follow schedules) are options of the same loop.
+"""
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import torch as th
 import torch.nn.functional as F
-
-from sb3_tdmpc.common.distributional import two_hot_inv
-from sb3_tdmpc.common.world_model import WorldModel
 
 # How the elites are weighted: "mppi" by exp(temperature * (v - v_max)) (TD-MPC2), "cem" equally.
 PLANNERS = ("mppi", "cem")
@@ -30,6 +32,8 @@ class MPPIConfig:
     :param episodic: cut the value estimate at predicted terminations
     :param planner: "mppi" (the elites weighted by ``exp(temperature * (v - v_max))``) or "cem" (the elites weighted
         equally; ``temperature`` is then unused), see :func:`plan`
+    :param momentum: weight of the previous mean in each refit, ``mean <- momentum * mean + (1 - momentum) * elite_mean``
+        (TD-MPC: 0.1; TD-MPC2: 0, the elite mean alone)
     """
 
     horizon: int = 3
@@ -43,6 +47,7 @@ class MPPIConfig:
     discount: float = 0.99
     episodic: bool = False
     planner: str = "mppi"
+    momentum: float = 0.0
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -60,6 +65,37 @@ class MPPIConfig:
             raise ValueError(f"temperature={self.temperature} must be > 0 (elite weights exp(temperature * (v - v_max))).")
         if not 0 < self.min_std <= self.max_std:
             raise ValueError(f"Need 0 < min_std ({self.min_std}) <= max_std ({self.max_std}).")
+        if not 0 <= self.momentum < 1:
+            raise ValueError(f"momentum={self.momentum} must be in [0, 1) (the weight of the previous mean in each refit).")
+
+
+class PlanningModel(Protocol):
+    """
+    What :func:`plan` needs of a world model. The leading dimensions of ``z`` and ``action`` broadcast against each
+    other in ``next`` and ``predicted_reward`` (a latent (n, 1, latent_dim) shared by actions (n, k, action_dim)).
+    """
+
+    action_dim: int
+
+    def next(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """Latent dynamics ``d(z, a)``, (..., latent_dim)."""
+        ...
+
+    def predicted_reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """Scalar reward ``R(z, a)``, (..., 1)."""
+        ...
+
+    def policy_action(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        """The policy's action at ``z`` as the planner mixes it in (with the policy's own exploration), in [-1, 1]."""
+        ...
+
+    def terminal_value(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        """Value of the final latents ``Q(z, pi(z))`` as the model estimates it, (..., 1)."""
+        ...
+
+    def termination(self, z: th.Tensor) -> th.Tensor:
+        """Termination logit of a latent state, (..., 1); only called when ``episodic``."""
+        ...
 
 
 class Plan(NamedTuple):
@@ -72,7 +108,7 @@ class Plan(NamedTuple):
 
 
 def rollout_return(
-    model: WorldModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig
+    model: PlanningModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
     Discounted reward of action sequences ``sum_t gamma^t R(z_t, a_t)`` (stopped after a predicted termination when
@@ -89,7 +125,7 @@ def rollout_return(
     alive = th.ones((), device=z.device, dtype=z.dtype)
     discount = 1.0
     for action in actions.unbind(0):
-        reward = two_hot_inv(model.reward(z, action), model.bins)
+        reward = model.predicted_reward(z, action)
         z = model.next(z, action)
         value = value + discount * alive * reward
         discount *= config.discount
@@ -99,17 +135,13 @@ def rollout_return(
     return value, alive.expand_as(value), z.expand(*value.shape[:-1], z.shape[-1])
 
 
-def terminal_value(model: WorldModel, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
-    """``Q_avg(z, pi(z))`` of the final latents (..., latent_dim), 2 random heads; returns (..., 1)."""
-    return model.Q(z, model.pi(z, generator).action, "avg", generator=generator)
-
-
 def estimate_value(
-    model: WorldModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, generator: th.Generator | None = None
+    model: PlanningModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, generator: th.Generator | None = None
 ) -> th.Tensor:
     """
-    Value of action sequences: ``sum_t gamma^t R(z_t, a_t) + gamma^H Q_avg(z_H, pi(z_H))``, stopped after a
-    predicted termination when episodic.
+    Value of action sequences: ``sum_t gamma^t R(z_t, a_t) + gamma^H V(z_H)`` with the model's terminal value
+    (TD-MPC2: ``Q_avg(z_H, pi(z_H))``; TD-MPC: ``min(Q1, Q2)(z_H, pi(z_H))``), stopped after a predicted termination when
+    episodic.
 
     :param model: world model
     :param z: start latents (N, latent_dim), or any shape broadcasting against the leading dimensions of ``actions[t]``
@@ -119,22 +151,24 @@ def estimate_value(
     :return: values (N, 1)
     """
     value, alive, z = rollout_return(model, z, actions, config)
-    return value + config.discount ** actions.shape[0] * alive * terminal_value(model, z, generator)
+    return value + config.discount ** actions.shape[0] * alive * model.terminal_value(z, generator)
 
 
 @th.no_grad()
 def plan(
-    model: WorldModel,
+    model: PlanningModel,
     z: th.Tensor,
     warm_start_mean: th.Tensor,
     config: MPPIConfig,
     explore: bool,
     generator: th.Generator | None = None,
+    horizon: int | None = None,
+    min_std: float | None = None,
 ) -> Plan:
     """
-    MPPI (TD-MPC2, Alg. 1): sample sequences around the mean (plus policy-prior rollouts), score them with the world
-    model, refit mean/std to the elites weighted by ``exp(temperature * (v - v_max))``; then execute the first action
-    of one elite drawn by its weight.
+    MPPI (TD-MPC2, Alg. 1; TD-MPC, Alg. 1): sample sequences around the mean (plus policy rollouts), score them with the
+    world model, refit mean/std to the elites weighted by ``exp(temperature * (v - v_max))`` (the mean mixed with the
+    previous one by ``config.momentum``); then execute the first action of one elite drawn by its weight.
 
     With ``config.planner="cem"`` (cross-entropy method) the elites are weighted equally: mean/std are refitted to their
     plain mean and std, and the executed action is the first action of an elite drawn uniformly. Everything else is
@@ -147,16 +181,26 @@ def plan(
     which samples the policy and the Q heads, is redrawn); and the first step of every sequence starts from its env's
     latent, which the dynamics and reward heads multiply once per env (:func:`~sb3_tdmpc.common.layers.linear_on_cat`).
 
-    :param model: world model
+    :param model: world model (:class:`PlanningModel`)
     :param z: latent state of each environment (n_envs, latent_dim)
-    :param warm_start_mean: initial mean of each environment (n_envs, horizon, action_dim), zeros at episode start
+    :param warm_start_mean: initial mean of each environment (n_envs, config.horizon, action_dim), zeros at episode start
     :param config: planner settings
     :param explore: add ``std[0] * N(0, 1)`` exploration noise to the executed action (training)
     :param generator: random generator (None: global RNG)
+    :param horizon: horizon of this plan, at most ``config.horizon`` (TD-MPC's horizon schedule); None:
+        ``config.horizon``. The warm start's first ``horizon`` steps are used, and the returned one keeps the length of
+        the given one (zeros past the shifted mean), so that a state of one shape serves every horizon
+    :param min_std: lower bound of the std in this plan (TD-MPC's std schedule); None: ``config.min_std``
     :return: the plan
     """
+    horizon = config.horizon if horizon is None else horizon
+    min_std = config.min_std if min_std is None else min_std
+    if not 1 <= horizon <= warm_start_mean.shape[1]:
+        raise ValueError(f"horizon={horizon} must be between 1 and the warm start's {warm_start_mean.shape[1]} steps.")
+    if not 0 < min_std <= config.max_std:
+        raise ValueError(f"Need 0 < min_std ({min_std}) <= max_std ({config.max_std}).")
     n_envs, action_dim = z.shape[0], model.action_dim
-    horizon, num_samples, num_pi = config.horizon, config.num_samples, config.num_pi_trajs
+    num_samples, num_pi = config.num_samples, config.num_pi_trajs
     final_discount = config.discount**horizon
     z_env = z.unsqueeze(1)  # (n_envs, 1, latent): shared by all sequences of an env
 
@@ -168,13 +212,13 @@ def plan(
     if num_pi > 0:
         z_pi = z.repeat_interleave(num_pi, dim=0)
         for t in range(horizon):
-            pi_action = model.pi(z_pi, generator).action
+            pi_action = model.policy_action(z_pi, generator)
             actions[t, :, :num_pi] = pi_action.view(n_envs, num_pi, action_dim)
             if t < horizon - 1:
                 z_pi = model.next(z_pi, pi_action)
         pi_return, pi_alive, pi_final_z = rollout_return(model, z_env, actions[:, :, :num_pi], config)
 
-    mean = warm_start_mean.transpose(0, 1).to(z.dtype)  # (H, n_envs, A)
+    mean = warm_start_mean[:, :horizon].transpose(0, 1).to(z.dtype)  # (H, n_envs, A)
     std = th.full_like(mean, config.max_std)
     for _ in range(config.iterations):
         noise = randn(horizon, n_envs, num_samples - num_pi, action_dim)
@@ -184,7 +228,7 @@ def plan(
         if num_pi > 0:
             value, alive = th.cat([pi_return, value], dim=1), th.cat([pi_alive, alive], dim=1)
             final_z = th.cat([pi_final_z, final_z], dim=1)
-        value = value + final_discount * alive * terminal_value(model, final_z, generator)
+        value = value + final_discount * alive * model.terminal_value(final_z, generator)
         value = value.view(n_envs, num_samples).nan_to_num(0.0)
         elite_value, elite_index = value.topk(config.num_elites, dim=1)
         elite_actions = actions.gather(2, elite_index[None, :, :, None].expand(horizon, -1, -1, action_dim))
@@ -194,12 +238,14 @@ def plan(
             # softmax(temperature * v) == exp(temperature * (v - v_max)) / sum(...)
             elite_weight = F.softmax(config.temperature * elite_value, dim=1)  # (n_envs, num_elites)
         weight = elite_weight[None, :, :, None]
-        mean = (weight * elite_actions).sum(dim=2)
-        std = (weight * (elite_actions - mean.unsqueeze(2)).pow(2)).sum(dim=2).sqrt().clamp(config.min_std, config.max_std)
+        elite_mean = (weight * elite_actions).sum(dim=2)
+        std = (weight * (elite_actions - elite_mean.unsqueeze(2)).pow(2)).sum(dim=2).sqrt().clamp(min_std, config.max_std)
+        mean = config.momentum * mean + (1 - config.momentum) * elite_mean if config.momentum > 0 else elite_mean
 
     chosen = th.multinomial(elite_weight, 1, generator=generator)  # (n_envs, 1)
     action = elite_actions[0].gather(1, chosen[:, :, None].expand(-1, -1, action_dim)).squeeze(1)
     if explore:
         action = action + std[0] * randn(n_envs, action_dim)
-    next_warm_start = th.cat([mean[1:], th.zeros_like(mean[:1])]).transpose(0, 1)
+    unplanned_steps = warm_start_mean.shape[1] - horizon + 1  # zeros after the shifted mean
+    next_warm_start = th.cat([mean[1:], mean.new_zeros(unplanned_steps, n_envs, action_dim)]).transpose(0, 1)
     return Plan(action=action.clamp(-1, 1), warm_start_mean=next_warm_start, mean=mean[0], std=std[0])

@@ -157,6 +157,10 @@ class WorldModel(nn.Module):
         """Reward logits ``R(z, a)``, shape (..., num_bins); ``z`` and ``action`` broadcast as in :meth:`next`."""
         return mlp_on_cat(self.reward_head, z, action)
 
+    def predicted_reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """The scalar reward of the reward distribution, ``two_hot_inv(R(z, a))``, shape (..., 1) (for the planner)."""
+        return two_hot_inv(self.reward(z, action), self.bins)
+
     def termination(self, z: th.Tensor) -> th.Tensor:
         """Termination logit of a (predicted) latent state, shape (..., 1)."""
         if self.termination_head is None:
@@ -184,6 +188,14 @@ class WorldModel(nn.Module):
             scaled_entropy=-gaussian_log_prob * self.action_dim,
             entropy=-squashed_log_prob,
         )
+
+    def policy_action(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        """A sample of the policy prior (the planner's policy sequences), shape (..., action_dim)."""
+        return self.pi(z, generator).action
+
+    def terminal_value(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        """``Q_avg(z, pi(z))``: 2 random heads at a policy sample, the planner's terminal value; shape (..., 1)."""
+        return self.Q(z, self.pi(z, generator).action, "avg", generator=generator)
 
     def Q(
         self,
