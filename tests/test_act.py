@@ -7,7 +7,7 @@ import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-import sb3_tdmpc.tdmpc2.policies
+import sb3_tdmpc.common.policies
 from sb3_tdmpc import TDMPC2
 from tests.conftest import DictObsEnv, small_kwargs
 
@@ -21,13 +21,13 @@ def make_env() -> gym.Env:
 def plan_calls(monkeypatch) -> list[int]:
     """Counts the calls of the planner made through the policy."""
     calls: list[int] = []
-    real_plan = sb3_tdmpc.tdmpc2.policies.plan
+    real_plan = sb3_tdmpc.common.policies.plan
 
     def counted_plan(*args, **kwargs):
         calls.append(1)
         return real_plan(*args, **kwargs)
 
-    monkeypatch.setattr(sb3_tdmpc.tdmpc2.policies, "plan", counted_plan)
+    monkeypatch.setattr(sb3_tdmpc.common.policies, "plan", counted_plan)
     return calls
 
 

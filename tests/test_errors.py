@@ -10,7 +10,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
-import sb3_tdmpc.tdmpc2.tdmpc2 as tdmpc2_module
+import sb3_tdmpc.common.base as base_module
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.buffers import sequence_buffer_nbytes
 from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs
@@ -173,14 +173,14 @@ def test_float_images_with_cnn_policy_refused_before_the_buffer_exists(monkeypat
     def no_allocation(*args, **kwargs):
         raise AssertionError("the replay buffer must not be built")
 
-    monkeypatch.setattr(tdmpc2_module.SequenceReplayBuffer, "__init__", no_allocation)
+    monkeypatch.setattr(base_module.SequenceReplayBuffer, "__init__", no_allocation)
     # 1M transitions of 3x64x64 float32 images (and next images) would be about 92 GiB
     with pytest.raises(ValueError, match=r"'CnnPolicy' needs image observations \(uint8 Box"):
         TDMPC2("CnnPolicy", FloatImageEnv(), buffer_size=1_000_000)
 
 
 def test_replay_buffer_too_large_for_memory(monkeypatch, capsys):
-    monkeypatch.setattr(tdmpc2_module, "available_memory_bytes", lambda: 2**29)
+    monkeypatch.setattr(base_module, "available_memory_bytes", lambda: 2**29)
     # 40x40x3 uint8 images and next images, 1-d float32 actions, planner mean/std, reward/done/timeout, segment length
     expected = sequence_buffer_nbytes(100_000, ImageObsEnv.observation_space, ImageObsEnv.action_space)
     assert expected == 100_000 * (2 * 40 * 40 * 3 + 3 * 4 + 3 * 4 + 4)

@@ -6,17 +6,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
-import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
 from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.layers import set_matmul_dtype
-from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
+from sb3_tdmpc.common.planner import MPPIConfig
+from sb3_tdmpc.common.policies import PlanningPolicy, check_observation_space, preprocess_entry, with_fused_step
 from sb3_tdmpc.common.precision import reuse_weight_casts
 from sb3_tdmpc.common.world_model import PolicySample, WorldModel
 
@@ -28,66 +26,6 @@ MODEL_SIZES: dict[int, dict[str, int]] = {
     48: dict(enc_dim=1792, mlp_dim=1792, latent_dim=768, num_enc_layers=4, num_q=5),
     317: dict(enc_dim=4096, mlp_dim=4096, latent_dim=1376, num_enc_layers=5, num_q=8),
 }
-
-
-# Non-image observation spaces the state encoder takes (Discrete/MultiDiscrete one-hot encoded, as in SB3).
-VECTOR_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
-
-
-def check_observation_space(observation_space: spaces.Space, policy_name: str) -> None:
-    """
-    Raise a clear error for observation spaces the policy cannot encode (called before anything is allocated).
-
-    :param observation_space: the env's observation space
-    :param policy_name: "MlpPolicy", "CnnPolicy" or "MultiInputPolicy"
-    """
-    if policy_name == "CnnPolicy":
-        if not (isinstance(observation_space, spaces.Box) and is_image_space(observation_space)):
-            raise ValueError(
-                f"TDMPC2 'CnnPolicy' needs image observations (uint8 Box of shape (C, H, W) or (H, W, C) with values in "
-                f"[0, 255]), got {observation_space}: use 'MlpPolicy' for vectors, or convert float images to uint8."
-            )
-        return
-    if policy_name == "MultiInputPolicy":
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                f"TDMPC2 'MultiInputPolicy' needs a Dict observation space, got {observation_space}: use 'MlpPolicy'."
-            )
-        for key, space in observation_space.spaces.items():
-            if not isinstance(space, VECTOR_SPACES) or is_image_space(space, check_channels=False):
-                raise ValueError(
-                    f"TDMPC2 'MultiInputPolicy' supports Dict observations of non-image Box, Discrete, MultiDiscrete or "
-                    f"MultiBinary entries; entry {key!r} is {space}."
-                )
-        return
-    if isinstance(observation_space, spaces.Dict):
-        raise ValueError(f"TDMPC2 'MlpPolicy' cannot encode Dict observations ({observation_space}): use 'MultiInputPolicy'.")
-    if not isinstance(observation_space, VECTOR_SPACES):
-        raise ValueError(f"TDMPC2 needs Box, Discrete, MultiDiscrete or MultiBinary observations, got {observation_space}.")
-    if is_image_space(observation_space, check_channels=False):
-        raise ValueError(f"TDMPC2 'MlpPolicy' got image observations {observation_space}: use 'CnnPolicy'.")
-
-
-def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, normalize_images: bool) -> th.Tensor:
-    """
-    SB3's preprocessing of one observation (``preprocess_obs``) for any number of leading (time, batch) dimensions:
-    Box as float (images scaled to [0, 1]), Discrete and MultiDiscrete one-hot encoded, MultiBinary as float.
-
-    :param obs: (*leading, *stored shape)
-    :param space: its observation space
-    :param leading_dims: number of leading dimensions
-    :param normalize_images: scale uint8 images to [0, 1]
-    :return: (*leading, *shape) for Box, (*leading, features) otherwise
-    """
-    if isinstance(space, spaces.Box):
-        return preprocess_obs(obs, space, normalize_images=normalize_images)  # type: ignore[return-value]
-    flat = obs.reshape(*obs.shape[:leading_dims], -1)
-    if isinstance(space, spaces.Discrete):
-        return F.one_hot(flat.long().squeeze(-1) - int(space.start), num_classes=int(space.n)).float()
-    if isinstance(space, spaces.MultiDiscrete):
-        columns = zip(flat.long().unbind(-1), space.nvec.reshape(-1), space.start.reshape(-1), strict=True)
-        return th.cat([F.one_hot(column - int(start), num_classes=int(n)) for column, n, start in columns], -1).float()
-    return flat.float()
 
 
 class ObservationNormalization(nn.Module):
@@ -169,11 +107,11 @@ class PriorActor(nn.Module):
         return action.unflatten(-1, self.action_shape)
 
 
-class TDMPC2Policy(BasePolicy):
+class TDMPC2Policy(PlanningPolicy):
     """
     TD-MPC2 policy: a :class:`WorldModel` and MPPI (or CEM) planning over it. ``predict`` plans (or acts with the policy
     prior, ``mpc=False``); the state it returns is the warm-start mean of every environment (n_envs, horizon,
-    action_dim), reset to zeros where ``episode_start`` is true.
+    action_dim), reset to zeros where ``episode_start`` is true (:class:`~sb3_tdmpc.common.policies.PlanningPolicy`).
 
     :param observation_space: observation space (flat Box)
     :param action_space: bounded Box action space
@@ -206,6 +144,7 @@ class TDMPC2Policy(BasePolicy):
     """
 
     policy_name: ClassVar[str] = "MlpPolicy"
+    algorithm_name: ClassVar[str] = "TDMPC2"
     world_model: WorldModel
 
     def __init__(
@@ -238,7 +177,7 @@ class TDMPC2Policy(BasePolicy):
     ):
         if model_size not in MODEL_SIZES:
             raise ValueError(f"model_size={model_size} is not a published TD-MPC2 size: choose one of {sorted(MODEL_SIZES)}.")
-        check_observation_space(observation_space, self.policy_name)
+        check_observation_space(observation_space, self.policy_name, self.algorithm_name)
         super().__init__(
             observation_space,
             action_space,
@@ -302,31 +241,13 @@ class TDMPC2Policy(BasePolicy):
                 {"params": other_params, "lr": learning_rate, "lr_scale": 1.0},
             ],
             lr=learning_rate,
-            **self._with_fused_step(self.optimizer_kwargs),
+            **with_fused_step(self.optimizer_class, self.optimizer_kwargs),
         )
         self.pi_optimizer = self.optimizer_class(
             [{"params": list(model.policy_prior.parameters()), "lr": learning_rate, "lr_scale": 1.0}],
             lr=learning_rate,
-            **self._with_fused_step(self.pi_optimizer_kwargs),
+            **with_fused_step(self.optimizer_class, self.pi_optimizer_kwargs),
         )
-
-    def _with_fused_step(self, optimizer_kwargs: dict[str, Any]) -> dict[str, Any]:
-        """
-        ``optimizer_kwargs`` plus ``fused=True`` for Adam/AdamW when the user chose no implementation: the fused step
-        computes the same update in one pass per parameter (on CPU 3-4x faster than the default ``foreach`` step,
-        about 8 ms of a default-size update). CPU support needs torch >= 2.4.
-        """
-        chosen = {"fused", "foreach", "differentiable"} & set(optimizer_kwargs)
-        torch_version = tuple(int(part) for part in th.__version__.split("+")[0].split(".")[:2])
-        is_adam = isinstance(self.optimizer_class, type) and issubclass(self.optimizer_class, th.optim.Adam | th.optim.AdamW)
-        if chosen or not is_adam or torch_version < (2, 4):
-            return optimizer_kwargs
-        return {**optimizer_kwargs, "fused": True}
-
-    @property
-    def precision(self) -> str:
-        """The dtype of the world model's matrix products, "float32" or "bfloat16" (:meth:`WorldModel.set_precision`)."""
-        return self.world_model.precision
 
     def make_encoder(self) -> StateEncoder | PixelEncoder:
         """The observation-space-specific part of the encoder (vectors and dicts of vectors)."""
@@ -360,38 +281,6 @@ class TDMPC2Policy(BasePolicy):
         )
         return data
 
-    def preprocess(self, obs: PyTorchObs, leading_dims: int = 1) -> PyTorchObs:
-        """
-        Observations as float tensors, the way SB3 preprocesses them (:func:`preprocess_entry`).
-
-        :param obs: observations with ``leading_dims`` leading dimensions (a dict of them for Dict spaces)
-        :param leading_dims: 1 for a batch (n_envs, ...), 2 for the replay windows (H + 1, B, ...)
-        """
-        if isinstance(obs, dict):
-            return {
-                key: preprocess_entry(value, self.observation_space[key], leading_dims, self.normalize_images)
-                for key, value in obs.items()
-            }
-        return preprocess_entry(obs, self.observation_space, leading_dims, self.normalize_images)
-
-    def plan(self, obs: PyTorchObs, warm_start_mean: th.Tensor, explore: bool, deterministic: bool = False) -> Plan:
-        """
-        Plan one action per environment.
-
-        :param obs: batched observations as tensors on the policy's device
-        :param warm_start_mean: (n_envs, horizon, action_dim) initial MPPI mean, in [-1, 1]
-        :param explore: add the planner's exploration noise (training)
-        :param deterministic: plan with a fixed random stream, so the same observation and state give the same action
-        :return: the plan; actions in [-1, 1]
-        """
-        generator = None
-        if deterministic:
-            generator = th.Generator(device=self.device)
-            generator.manual_seed(0)
-        with th.no_grad(), reuse_weight_casts():  # the weights are fixed during one planning call
-            z = self.world_model.encode(self.preprocess(obs))
-            return plan(self.world_model, z, warm_start_mean.to(self.device), self.planner_config, explore, generator)
-
     def act_with_prior(self, obs: PyTorchObs) -> PolicySample:
         """
         The policy prior at the observations, without planning (``mpc=False``).
@@ -416,32 +305,6 @@ class TDMPC2Policy(BasePolicy):
         """
         return PriorActor(self, vec_normalize).to(device)
 
-    def initial_state(self, n_envs: int) -> np.ndarray:
-        """Warm-start means of ``n_envs`` environments at episode start (zeros)."""
-        return np.zeros((n_envs, self.planner_config.horizon, self.world_model.action_dim), dtype=np.float32)
-
-    def warm_start_from_state(self, state: Any, n_envs: int, episode_start: np.ndarray | None) -> th.Tensor:
-        """Validate the ``state`` passed to ``predict`` and zero the rows of environments that start an episode."""
-        expected = (n_envs, self.planner_config.horizon, self.world_model.action_dim)
-        if state is None:
-            warm_start = self.initial_state(n_envs)
-        else:
-            warm_start = np.array(state, dtype=np.float32)
-            if warm_start.shape != expected:
-                raise ValueError(
-                    f"TDMPC2 predict: state has shape {np.shape(state)}, expected {expected} (n_envs, horizon, action_dim): "
-                    "pass back the state returned by the previous predict call, or None at the start."
-                )
-        if episode_start is not None:
-            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-            if starts.shape[0] != n_envs:
-                raise ValueError(
-                    f"TDMPC2 predict: episode_start has {starts.shape[0]} entries for {n_envs} observation(s): pass one "
-                    "flag per env (e.g. the `dones` of the last VecEnv step), or None."
-                )
-            warm_start[starts] = 0.0
-        return th.as_tensor(warm_start, device=self.device)
-
     def predict(  # type: ignore[override]
         self,
         observation: np.ndarray | dict[str, np.ndarray],
@@ -463,32 +326,12 @@ class TDMPC2Policy(BasePolicy):
             start of a fresh episode, as no plan was made), so callers pass it back unchanged whichever way they act
         :return: actions in the action space's bounds, and the next state (n_envs, horizon, action_dim)
         """
-        self.set_training_mode(False)
-        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
-            raise ValueError(
-                "predict() got an (obs, info) tuple: pass the observation only (Gymnasium's reset returns obs, info)."
-            )
-        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
-        first = next(iter(obs_tensor.values())) if isinstance(obs_tensor, dict) else obs_tensor
-        warm_start = self.warm_start_from_state(state, first.shape[0], episode_start)
         if mpc:
-            result = self.plan(obs_tensor, warm_start, explore=not deterministic, deterministic=deterministic)
-            action, next_state = result.action, result.warm_start_mean
-        else:
-            prior = self.act_with_prior(obs_tensor)
-            action, next_state = (prior.mean if deterministic else prior.action), th.zeros_like(warm_start)
-        actions = self.unscale_action(action.cpu().numpy().reshape(-1, *self.action_space.shape))  # type: ignore[misc]
-        if not vectorized_env:
-            actions = actions.squeeze(axis=0)
-        return actions, next_state.cpu().numpy()
-
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        first = next(iter(observation.values())) if isinstance(observation, dict) else observation
-        warm_start = th.zeros(first.shape[0], self.planner_config.horizon, self.world_model.action_dim, device=self.device)
-        return self.plan(observation, warm_start, explore=not deterministic, deterministic=deterministic).action
-
-    def forward(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        return self._predict(observation, deterministic)
+            return super().predict(observation, state, episode_start, deterministic)
+        obs_tensor, vectorized_env, warm_start = self._prepare_predict(observation, state, episode_start)
+        prior = self.act_with_prior(obs_tensor)
+        action = prior.mean if deterministic else prior.action
+        return self._env_actions(action, vectorized_env), th.zeros_like(warm_start).cpu().numpy()
 
 
 class TDMPC2MultiInputPolicy(TDMPC2Policy):
