@@ -244,6 +244,8 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         """Log the replay buffer's memory at verbose >= 1; refuse one that cannot fit before it is allocated."""
         name = type(self).__name__
         needed = sequence_buffer_nbytes(self.buffer_size, self.observation_space, self.action_space, self.n_envs)
+        # what a buffer class stores besides the sequence buffer's arrays (e.g. the trees of prioritized replay)
+        needed += getattr(self.replay_buffer_class, "extra_nbytes_per_transition", 0) * self.buffer_size
         available = available_memory_bytes()
         if self.verbose >= 1:
             print(f"{name}: replay buffer of {self.buffer_size:,} transitions needs about {needed / 2**30:.2f} GiB.")

@@ -11,11 +11,26 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_tdmpc.common.base import TDMPCBase
-from sb3_tdmpc.common.distributional import soft_ce
+from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
 from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length, is_gymnasium_mujoco
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
+from sb3_tdmpc.common.prioritized import importance_weights
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
+
+
+def weighted_mse(prediction: th.Tensor, target: th.Tensor, weights: th.Tensor | None) -> th.Tensor:
+    """
+    ``F.mse_loss(prediction, target)`` with each sample's squared error (mean over the features) weighted.
+
+    :param prediction: (B, features)
+    :param target: (B, features)
+    :param weights: (B, 1) importance weights, or None (unweighted)
+    :return: the scalar loss
+    """
+    if weights is None:
+        return F.mse_loss(prediction, target)
+    return (weights * (prediction - target).pow(2).mean(dim=-1, keepdim=True)).mean()
 
 
 class TDMPC2(TDMPCBase):
@@ -76,7 +91,10 @@ class TDMPC2(TDMPCBase):
         mostly helps on GPUs. Compiling takes a minute or two at the first plans and updates; on CPU the eager path is
         usually as fast or faster
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
-    :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space)
+    :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space:
+        ``SequenceReplayBuffer`` or ``DictSequenceReplayBuffer``); with
+        :class:`~sb3_tdmpc.common.prioritized.PrioritizedSequenceReplayBuffer` (or its Dict variant) the world-model
+        losses are importance-weighted and the windows' priorities are their value errors (see :meth:`_update`)
     :param replay_buffer_kwargs: extra arguments of the replay buffer
     :param optimize_memory_usage: not supported by the sequence replay buffers (must be False); kept for SB3's signature
     :param policy_kwargs: architecture: ``model_size`` (1, 5, 19, 48, 317) and overrides
@@ -303,10 +321,15 @@ class TDMPC2(TDMPCBase):
         self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
 
     def _update(self, batch: Any) -> dict[str, th.Tensor]:
-        """One TD-MPC2 update: world model (consistency, reward, value, termination), policy prior, target Q."""
+        """
+        One TD-MPC2 update: world model (consistency, reward, value, termination), policy prior, target Q. From a
+        prioritized replay buffer, the world-model losses of each window are multiplied by its importance weight and its
+        priority becomes its value error ``sum_t rho^t mean_heads |Q(z_t, a_t) - td_target_t|``.
+        """
         model = self.policy.world_model
         obs = self.policy.preprocess(batch.observations, leading_dims=2)
         actions, rewards, terminations = batch.actions.float(), batch.rewards.float(), batch.terminations.float()
+        weights = importance_weights(batch)  # (B, 1), None when sampled uniformly
         horizon = actions.shape[0]
         rho_weights = self.rho ** th.arange(horizon + 1, device=self.device, dtype=th.float32)
 
@@ -322,13 +345,16 @@ class TDMPC2(TDMPCBase):
         consistency_loss = th.zeros((), device=self.device)
         for t in range(horizon):
             z = model.next(z, actions[t])
-            consistency_loss = consistency_loss + rho_weights[t] * F.mse_loss(z, next_z[t])
+            consistency_loss = consistency_loss + rho_weights[t] * weighted_mse(z, next_z[t], weights)
             latents.append(z)
         zs = th.stack(latents)  # (H+1, B, latent)
 
         num_bins, vmin, vmax = model.num_bins, model.vmin, model.vmax
         reward_ce = soft_ce(model.reward(zs[:-1], actions), rewards, num_bins, vmin, vmax)  # (H, B, 1)
-        value_ce = soft_ce(model.Q(zs[:-1], actions, "all"), td_target.unsqueeze(0), num_bins, vmin, vmax)
+        value_logits = model.Q(zs[:-1], actions, "all")  # (num_q, H, B, num_bins)
+        value_ce = soft_ce(value_logits, td_target.unsqueeze(0), num_bins, vmin, vmax)
+        if weights is not None:
+            reward_ce, value_ce = reward_ce * weights, value_ce * weights
         losses = {
             "consistency_loss": consistency_loss / horizon,
             "reward_loss": (reward_ce.mean(dim=(1, 2)) * rho_weights[:-1]).mean(),
@@ -340,7 +366,8 @@ class TDMPC2(TDMPCBase):
             + self.value_coef * losses["value_loss"]
         )
         if self.episodic:
-            losses["termination_loss"] = F.binary_cross_entropy_with_logits(model.termination(zs[1:]), terminations)
+            termination_logits = model.termination(zs[1:])
+            losses["termination_loss"] = F.binary_cross_entropy_with_logits(termination_logits, terminations, weight=weights)
             total_loss = total_loss + self.termination_coef * losses["termination_loss"]
         losses["total_loss"] = total_loss
         self.policy.optimizer.zero_grad(set_to_none=True)
@@ -348,6 +375,10 @@ class TDMPC2(TDMPCBase):
         grad_norm = th.nn.utils.clip_grad_norm_(model.world_model_parameters(), self.grad_clip_norm)
         self._raise_if_not_finite({**losses, "grad_norm": grad_norm})  # one host sync, before the parameters change
         self.policy.optimizer.step()
+        if weights is not None:
+            q_values = two_hot_inv(value_logits.detach(), model.bins)  # (num_q, H, B, 1)
+            value_errors = (q_values - td_target).abs().mean(dim=0)  # (H, B, 1)
+            self.replay_buffer.update_priorities(batch.indices, (rho_weights[:-1, None, None] * value_errors).sum(dim=0))
 
         policy_metrics = self._update_policy_prior(zs.detach(), batch, rho_weights)
         model.soft_update_target_q(self.tau)
