@@ -1,4 +1,4 @@
-"""Shared settings of the test suite: a tiny TD-MPC2 so that every test runs in seconds on a CPU."""
+"""Shared settings of the test suite: a tiny TD-MPC2 and TD-MPC so that every test runs in seconds on a CPU."""
 
 import gymnasium as gym
 import numpy as np
@@ -21,6 +21,23 @@ SMALL_KWARGS = dict(
 def small_kwargs(**overrides):
     """SMALL_KWARGS with some entries replaced."""
     return {**SMALL_KWARGS, **overrides}
+
+
+# The same for TD-MPC; 40 samples so that int(0.05 * 40) = 2 policy sequences are planned besides.
+SMALL_TDMPC_KWARGS = dict(
+    policy_kwargs=dict(latent_dim=16, mlp_dim=32, enc_dim=32),
+    num_samples=40,
+    num_elites=4,
+    iterations=2,
+    learning_starts=50,
+    batch_size=8,
+    buffer_size=2000,
+)
+
+
+def small_tdmpc_kwargs(**overrides):
+    """SMALL_TDMPC_KWARGS with some entries replaced."""
+    return {**SMALL_TDMPC_KWARGS, **overrides}
 
 
 class DictObsEnv(gym.Env):

@@ -1,4 +1,6 @@
-"""Observation encoders: the part of TD-MPC2's encoder that depends on the observation space."""
+"""Observation encoders: the part of the world models' encoder that depends on the observation space."""
+
+from collections.abc import Callable
 
 import torch as th
 from gymnasium import spaces
@@ -25,15 +27,23 @@ class FlattenDict(nn.Module):
 
 class StateEncoder(nn.Module):
     """
-    TD-MPC2's state encoder body: ``max(num_enc_layers - 1, 1)`` normed layers of ``enc_dim`` on the flat observation
-    (dict observations are flattened and concatenated). The world model adds the SimNorm output block.
+    The state encoder body: ``max(num_enc_layers - 1, 1)`` blocks of ``enc_dim`` on the flat observation (dict
+    observations are flattened and concatenated); TD-MPC2's normed ``Linear -> LayerNorm -> Mish`` blocks by default.
+    The world model adds the output layer (TD-MPC2: a SimNorm block; TD-MPC: a linear layer).
 
     :param observation_space: a Box of vectors (or Discrete, MultiDiscrete, MultiBinary), or a Dict of them
     :param enc_dim: hidden width
-    :param num_enc_layers: encoder depth including the output block
+    :param num_enc_layers: encoder depth including the output layer
+    :param block: builds one hidden block from its input and output widths
     """
 
-    def __init__(self, observation_space: spaces.Box | spaces.Dict, enc_dim: int, num_enc_layers: int):
+    def __init__(
+        self,
+        observation_space: spaces.Box | spaces.Dict,
+        enc_dim: int,
+        num_enc_layers: int,
+        block: Callable[[int, int], nn.Module] = normed_linear,
+    ):
         super().__init__()
         entries = dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict) else {"": observation_space}
         self.flatten_dict: FlattenDict | None = (
@@ -43,7 +53,7 @@ class StateEncoder(nn.Module):
         self.obs_ndim = {key: len(space.shape) if isinstance(space, spaces.Box) else 1 for key, space in entries.items()}
         in_dim = sum(get_flattened_obs_dim(space) for space in entries.values())
         dims = [in_dim] + [enc_dim] * max(num_enc_layers - 1, 1)
-        self.body = nn.Sequential(*[normed_linear(dims[i], dims[i + 1]) for i in range(len(dims) - 1)])
+        self.body = nn.Sequential(*[block(dims[i], dims[i + 1]) for i in range(len(dims) - 1)])
         self.out_dim = enc_dim
 
     def forward(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
@@ -94,7 +104,7 @@ class PixelEncoder(nn.Module):
         in_channels, height, width = observation_space.shape
         if min(height, width) < 39:
             raise ValueError(
-                f"TDMPC2 'CnnPolicy' needs images of at least 39x39 pixels for its conv stack, got {height}x{width} "
+                f"'CnnPolicy' needs images of at least 39x39 pixels for its conv stack, got {height}x{width} "
                 "(TD-MPC2 uses 64x64): resize the observations, e.g. with gymnasium.wrappers.ResizeObservation."
             )
         self.shift_pad = shift_pad

@@ -1,4 +1,7 @@
-"""Building blocks of the TD-MPC2 world model: LayerNorm+Mish MLPs, SimNorm and a batched Q-ensemble."""
+"""
+Building blocks of the world models: TD-MPC2's LayerNorm+Mish MLPs, SimNorm and batched Q-ensemble, and TD-MPC's
+ELU MLPs, all of them on the :class:`Linear` whose matrix products follow the model's precision.
+"""
 
 import math
 from typing import Any
@@ -286,6 +289,24 @@ def mlp(
     else:
         layers.append(normed_linear(dims[-1], out_dim, activation=output_activation))
     return nn.Sequential(*layers)
+
+
+def elu_linear(in_dim: int, out_dim: int) -> nn.Sequential:
+    """``Linear -> ELU``, the block of TD-MPC's MLPs."""
+    return nn.Sequential(Linear(in_dim, out_dim), nn.ELU())
+
+
+def elu_mlp(in_dim: int, hidden_dims: list[int], out_dim: int) -> nn.Sequential:
+    """
+    TD-MPC's MLP: :func:`elu_linear` blocks, then a plain ``Linear`` output (no normalisation).
+
+    :param in_dim: input features
+    :param hidden_dims: width of each hidden layer
+    :param out_dim: output features
+    :return: the network (its blocks as :func:`mlp_on_cat` expects them)
+    """
+    dims = [in_dim, *hidden_dims]
+    return nn.Sequential(*[elu_linear(dims[i], dims[i + 1]) for i in range(len(hidden_dims))], Linear(dims[-1], out_dim))
 
 
 def linear_on_cat(linear: nn.Linear, z: th.Tensor, a: th.Tensor) -> th.Tensor:

@@ -5,6 +5,7 @@ the planner only needs the small :class:`PlanningModel` interface, and TD-MPC's 
 horizon and a std floor that follow schedules) are options of the same loop.
 """
 
+import re
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
@@ -67,6 +68,56 @@ class MPPIConfig:
             raise ValueError(f"Need 0 < min_std ({self.min_std}) <= max_std ({self.max_std}).")
         if not 0 <= self.momentum < 1:
             raise ValueError(f"momentum={self.momentum} must be in [0, 1) (the weight of the previous mean in each refit).")
+
+
+@dataclass(frozen=True)
+class LinearSchedule:
+    """
+    A planning setting that moves linearly from ``initial`` to ``final`` over the first ``duration`` env steps, then
+    stays at ``final``: ``(1 - mix) * initial + mix * final`` with ``mix = clip(step / duration, 0, 1)`` (the
+    official TD-MPC code's ``linear(initial, final, duration)``, e.g. its horizon and std schedules).
+
+    :param initial: value at step 0
+    :param final: value from step ``duration`` on
+    :param duration: steps of the change (> 0)
+    """
+
+    initial: float
+    final: float
+    duration: float
+
+    @classmethod
+    def parse(cls, schedule: "str | float | LinearSchedule") -> "LinearSchedule":
+        """
+        :param schedule: ``"linear(initial, final, duration)"``, a constant number (or its string), or a schedule
+        :return: the schedule
+        """
+        if isinstance(schedule, LinearSchedule):
+            return schedule
+        if not isinstance(schedule, bool):
+            try:
+                constant = float(schedule)  # a number, or a string of one (as the official code accepts)
+                return cls(constant, constant, 1.0)
+            except (TypeError, ValueError):
+                pass
+        match = re.fullmatch(r"\s*linear\(([^,]+),([^,]+),([^,]+)\)\s*", str(schedule))
+        try:
+            initial, final, duration = (float(group) for group in match.groups())  # type: ignore[union-attr]
+        except (AttributeError, ValueError):
+            raise ValueError(
+                f"schedule {schedule!r}: use 'linear(initial, final, duration)' (e.g. 'linear(1, 5, 25000)') or a number."
+            ) from None
+        if not duration > 0:
+            raise ValueError(f"schedule {schedule!r}: the duration must be > 0.")
+        return cls(initial, final, duration)
+
+    def __call__(self, step: float) -> float:
+        """
+        :param step: env steps so far
+        :return: the value at that step
+        """
+        mix = min(max(step / self.duration, 0.0), 1.0)
+        return (1.0 - mix) * self.initial + mix * self.final
 
 
 class PlanningModel(Protocol):
