@@ -3,7 +3,10 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
+
+from sb3_tdmpc.common.buffers import SequenceReplayBufferSamples
 
 # A tiny model and planner; the published defaults are for users, not for a 2-core CI machine.
 SMALL_KWARGS = dict(
@@ -23,21 +26,30 @@ def small_kwargs(**overrides):
     return {**SMALL_KWARGS, **overrides}
 
 
-# The same for TD-MPC; 40 samples so that int(0.05 * 40) = 2 policy sequences are planned besides.
-SMALL_TDMPC_KWARGS = dict(
-    policy_kwargs=dict(latent_dim=16, mlp_dim=32, enc_dim=32),
-    num_samples=40,
-    num_elites=4,
-    iterations=2,
-    learning_starts=50,
-    batch_size=8,
-    buffer_size=2000,
-)
+# The same for TD-MPC (which has no num_pi_trajs: 40 samples plan int(0.05 * 40) = 2 policy sequences besides).
+SMALL_TDMPC_KWARGS = {
+    **{name: value for name, value in SMALL_KWARGS.items() if name != "num_pi_trajs"},
+    "policy_kwargs": dict(latent_dim=16, mlp_dim=32, enc_dim=32),
+    "num_samples": 40,
+}
 
 
 def small_tdmpc_kwargs(**overrides):
     """SMALL_TDMPC_KWARGS with some entries replaced."""
     return {**SMALL_TDMPC_KWARGS, **overrides}
+
+
+def random_windows(horizon: int, batch_size: int, seed: int = 0) -> SequenceReplayBufferSamples:
+    """A batch of random Pendulum-shaped windows (obs 3, action 1) without terminations, for the update tests."""
+    rng = np.random.default_rng(seed)
+    return SequenceReplayBufferSamples(
+        observations=th.tensor(rng.normal(size=(horizon + 1, batch_size, 3)), dtype=th.float32),
+        actions=th.tensor(rng.uniform(-1, 1, size=(horizon, batch_size, 1)), dtype=th.float32),
+        rewards=th.tensor(rng.normal(size=(horizon, batch_size, 1)), dtype=th.float32),
+        terminations=th.zeros(horizon, batch_size, 1),
+        planner_means=th.zeros(horizon, batch_size, 1),
+        planner_stds=th.ones(horizon, batch_size, 1),
+    )
 
 
 class DictObsEnv(gym.Env):

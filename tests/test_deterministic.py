@@ -1,14 +1,18 @@
 """Same seed, same run (SB3's tests/test_deterministic.py)."""
 
 import numpy as np
+import pytest
 import torch as th
 
-from sb3_tdmpc import TDMPC2
-from tests.conftest import small_kwargs
+from sb3_tdmpc import TDMPC, TDMPC2
+from tests.conftest import small_kwargs, small_tdmpc_kwargs
+
+ALGORITHMS = {"tdmpc2": (TDMPC2, small_kwargs), "tdmpc": (TDMPC, small_tdmpc_kwargs)}
 
 
-def run(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
-    model = TDMPC2("MlpPolicy", "Pendulum-v1", seed=seed, **small_kwargs())
+def run(algo: str, seed: int) -> tuple[list[np.ndarray], np.ndarray]:
+    algorithm, kwargs = ALGORITHMS[algo]
+    model = algorithm("MlpPolicy", "Pendulum-v1", seed=seed, **kwargs())
     model.learn(90)
     params = [p.detach().clone().numpy() for p in model.policy.parameters()]
     obs = np.linspace(-1, 1, 9, dtype=np.float32).reshape(3, 3)
@@ -16,12 +20,13 @@ def run(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
     return params, actions
 
 
-def test_same_seed_same_parameters_and_actions():
+@pytest.mark.parametrize("algo", list(ALGORITHMS))
+def test_same_seed_same_parameters_and_actions(algo):
     th.use_deterministic_algorithms(True)
     try:
-        params_a, actions_a = run(4)
-        params_b, actions_b = run(4)
-        params_c, _ = run(5)
+        params_a, actions_a = run(algo, 4)
+        params_b, actions_b = run(algo, 4)
+        params_c, _ = run(algo, 5)
     finally:
         th.use_deterministic_algorithms(False)
     for a, b in zip(params_a, params_b, strict=True):

@@ -12,7 +12,8 @@ from sb3_tdmpc.common.distributional import soft_ce, symexp, symlog, two_hot, tw
 from sb3_tdmpc.common.env_util import discount_from_episode_length
 from sb3_tdmpc.common.layers import QEnsemble, SimNorm
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
-from tests.conftest import small_kwargs
+from sb3_tdmpc.common.prioritized import PrioritizedSequenceReplayBufferSamples
+from tests.conftest import random_windows, small_kwargs
 
 BINS = th.linspace(-10, 10, 101)
 
@@ -189,23 +190,20 @@ def test_mppi_finds_the_best_action_sequence_per_env():
     assert th.all(result.std >= config.min_std) and th.all(result.std <= config.max_std)
 
 
-def test_update_losses_match_reference(model):
-    """The batched update computes the losses of TD-MPC2's update written step by step (official loop form)."""
+@pytest.mark.parametrize("prioritized", [False, True])
+def test_update_losses_match_reference(model, prioritized):
+    """
+    The batched update computes the losses of TD-MPC2's update written step by step (official loop form); from a
+    prioritized buffer, each window's losses weighted by its importance weight and its priority its value error.
+    """
     world_model = model.policy.world_model
     H, B = 3, 6
-    generator = np.random.default_rng(0)
-    batch = type(
-        "Batch",
-        (),
-        dict(
-            observations=th.tensor(generator.normal(size=(H + 1, B, 3)), dtype=th.float32),
-            actions=th.tensor(generator.uniform(-1, 1, size=(H, B, 1)), dtype=th.float32),
-            rewards=th.tensor(generator.normal(size=(H, B, 1)), dtype=th.float32),
-            terminations=th.zeros(H, B, 1),
-            planner_means=th.zeros(H, B, 1),
-            planner_stds=th.ones(H, B, 1),
-        ),
-    )
+    batch = random_windows(H, B)
+    w, sent = th.ones(B), {}
+    if prioritized:
+        w = th.tensor(np.random.default_rng(1).uniform(0.1, 1.0, size=B), dtype=th.float32)
+        batch = PrioritizedSequenceReplayBufferSamples(*batch, weights=w[:, None], indices=np.arange(B))
+        model.replay_buffer.update_priorities = lambda indices, priorities: sent.update(indices=indices, priorities=priorities)
     rho, gamma = model.rho, model.gamma
     th.manual_seed(5)
     with th.no_grad():
@@ -215,15 +213,16 @@ def test_update_losses_match_reference(model):
         q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), BINS)
         td_target = batch.rewards + gamma * q_next.view(2, H, B, 1).min(0).values
         z = world_model.encode(batch.observations[0])
-        consistency, reward_loss, value_loss = 0.0, 0.0, 0.0
+        consistency, reward_loss, value_loss, value_errors = 0.0, 0.0, 0.0, th.zeros(B)
         for t in range(H):
             za = th.cat([z, batch.actions[t]], -1)
-            reward_loss += rho**t * soft_ce(world_model.reward_head(za), batch.rewards[t], 101, -10, 10).mean()
+            reward_loss += rho**t * (w * soft_ce(world_model.reward_head(za), batch.rewards[t], 101, -10, 10)[:, 0]).mean()
             for head in range(world_model.num_q):
                 logits = reference_q_head(world_model.q_ensemble, head, za)
-                value_loss += rho**t * soft_ce(logits, td_target[t], 101, -10, 10).mean()
+                value_loss += rho**t * (w * soft_ce(logits, td_target[t], 101, -10, 10)[:, 0]).mean()
+                value_errors += rho**t * (two_hot_inv(logits, BINS)[:, 0] - td_target[t, :, 0]).abs() / world_model.num_q
             z = world_model.next(z, batch.actions[t])
-            consistency += rho**t * F.mse_loss(z, next_z[t])
+            consistency += rho**t * (w * F.mse_loss(z, next_z[t], reduction="none").mean(-1)).mean()
     th.manual_seed(5)
     model.policy.set_training_mode(True)
     logged = model._update(batch)
@@ -232,3 +231,6 @@ def test_update_losses_match_reference(model):
     assert logged["value_loss"].item() == pytest.approx(value_loss.item() / (H * world_model.num_q), rel=1e-4)
     expected_total = 20 * consistency.item() / H + 0.1 * reward_loss.item() / H + 0.1 * value_loss.item() / (3 * H)
     assert logged["total_loss"].item() == pytest.approx(expected_total, rel=1e-4)
+    if prioritized:
+        np.testing.assert_array_equal(sent["indices"], np.arange(B))
+        th.testing.assert_close(sent["priorities"][:, 0], value_errors, rtol=1e-4, atol=1e-5)

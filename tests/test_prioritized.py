@@ -7,14 +7,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-import torch.nn.functional as F
 from scipy import stats
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.buffers import SequenceReplayBufferSamples
-from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
 from sb3_tdmpc.common.prioritized import (
     DictPrioritizedSequenceReplayBuffer,
     PrioritizedSequenceReplayBuffer,
@@ -32,7 +30,6 @@ from tests.test_buffers import (
     fill,
     transition,
 )
-from tests.test_math import reference_q_head
 
 
 def make_buffer(buffer_size: int, n_envs: int = 1, horizon: int = 3, **kwargs) -> PrioritizedSequenceReplayBuffer:
@@ -238,58 +235,3 @@ def test_tdmpc2_learns_with_the_prioritized_buffer(tmp_path):
     loaded.load_replay_buffer(tmp_path / "buffer")
     loaded.learn(10, reset_num_timesteps=False)
     assert loaded._n_updates == model._n_updates + 10
-
-
-def test_tdmpc2_update_weights_its_losses_and_sets_value_error_priorities():
-    """The world-model losses of TDMPC2's update, each window weighted, and the priorities it sends to the buffer."""
-    th.manual_seed(0)
-    kwargs = small_kwargs(policy_kwargs=dict(model_size=1, latent_dim=16, mlp_dim=32, enc_dim=32, num_q=3, dropout=0.0))
-    model = TDMPC2("MlpPolicy", "Pendulum-v1", replay_buffer_class=PrioritizedSequenceReplayBuffer, **kwargs)
-    world_model = model.policy.world_model
-    for p in world_model.parameters():
-        p.data.normal_(0, 0.3)
-    world_model.target_q.load_state_dict(world_model.q_ensemble.state_dict())
-    H, B = 3, 6
-    rng = np.random.default_rng(0)
-    weights = th.tensor(rng.uniform(0.1, 1.0, size=(B, 1)), dtype=th.float32)
-    batch = PrioritizedSequenceReplayBufferSamples(
-        observations=th.tensor(rng.normal(size=(H + 1, B, 3)), dtype=th.float32),
-        actions=th.tensor(rng.uniform(-1, 1, size=(H, B, 1)), dtype=th.float32),
-        rewards=th.tensor(rng.normal(size=(H, B, 1)), dtype=th.float32),
-        terminations=th.zeros(H, B, 1),
-        planner_means=th.zeros(H, B, 1),
-        planner_stds=th.ones(H, B, 1),
-        weights=weights,
-        indices=np.arange(B),
-    )
-    rho, gamma, w = model.rho, model.gamma, weights[:, 0]
-    th.manual_seed(5)
-    with th.no_grad():
-        next_z = world_model.encode(batch.observations[1:])
-        pi_next = world_model.pi(next_z).action
-        members = th.randperm(world_model.num_q)[:2]
-        q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), world_model.bins)
-        td_target = batch.rewards + gamma * q_next.view(2, H, B, 1).min(0).values
-        z = world_model.encode(batch.observations[0])
-        consistency, reward_loss, value_loss, errors = 0.0, 0.0, 0.0, th.zeros(B)
-        for t in range(H):
-            za = th.cat([z, batch.actions[t]], -1)
-            reward_ce = soft_ce(world_model.reward_head(za), batch.rewards[t], 101, -10, 10)[:, 0]
-            reward_loss += rho**t * (w * reward_ce).mean()
-            for head in range(world_model.num_q):
-                logits = reference_q_head(world_model.q_ensemble, head, za)
-                value_loss += rho**t * (w * soft_ce(logits, td_target[t], 101, -10, 10)[:, 0]).mean()
-                q_value = two_hot_inv(logits, world_model.bins)[:, 0]
-                errors += rho**t * (q_value - td_target[t, :, 0]).abs() / world_model.num_q
-            z = world_model.next(z, batch.actions[t])
-            consistency += rho**t * (w * F.mse_loss(z, next_z[t], reduction="none").mean(-1)).mean()
-    sent = {}
-    model.replay_buffer.update_priorities = lambda indices, priorities: sent.update(indices=indices, priorities=priorities)
-    th.manual_seed(5)
-    model.policy.set_training_mode(True)
-    logged = model._update(batch)
-    assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
-    assert logged["reward_loss"].item() == pytest.approx(reward_loss.item() / H, rel=1e-4)
-    assert logged["value_loss"].item() == pytest.approx(value_loss.item() / (H * world_model.num_q), rel=1e-4)
-    np.testing.assert_array_equal(sent["indices"], np.arange(B))
-    th.testing.assert_close(sent["priorities"][:, 0], errors, rtol=1e-4, atol=1e-5)

@@ -26,7 +26,7 @@ from sb3_tdmpc.common.layers import (
     simnorm,
 )
 from sb3_tdmpc.common.planner import MPPIConfig, plan
-from tests.conftest import small_kwargs
+from tests.conftest import random_windows, small_kwargs
 
 EXTREMES = th.tensor([0.0, 1e-8, -1e-8, 1.0, -1.0, 5.0, -5.0, 20.0, -20.0, 44.0, 45.0, 88.0, 89.0, -88.0, -104.0, 1e4, -1e4])
 
@@ -278,20 +278,8 @@ def test_update_matches_plain_layers(monkeypatch):
     model = TDMPC2("MlpPolicy", "Pendulum-v1", policy_constraint=True, **kwargs)
     for p in model.policy.world_model.parameters():
         p.data.normal_(0, 0.3)
-    rng = np.random.default_rng(0)
     H, B = 3, 6
-    batch = type(
-        "Batch",
-        (),
-        dict(
-            observations=th.tensor(rng.normal(size=(H + 1, B, 3)), dtype=th.float32),
-            actions=th.tensor(rng.uniform(-1, 1, size=(H, B, 1)), dtype=th.float32),
-            rewards=th.tensor(rng.normal(size=(H, B, 1)), dtype=th.float32),
-            terminations=th.zeros(H, B, 1),
-            planner_means=th.zeros(H, B, 1),
-            planner_stds=th.ones(H, B, 1),
-        ),
-    )
+    batch = random_windows(H, B)
     policy_state = copy.deepcopy(model.policy.state_dict())
     optimizer_states = [copy.deepcopy(o.state_dict()) for o in (model.policy.optimizer, model.policy.pi_optimizer)]
 

@@ -28,7 +28,7 @@ from sb3_tdmpc.common.prioritized import (
     PrioritizedSequenceReplayBuffer,
     PrioritizedSequenceReplayBufferSamples,
 )
-from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs, small_tdmpc_kwargs
+from tests.conftest import DictObsEnv, ImageObsEnv, random_windows, small_kwargs, small_tdmpc_kwargs
 
 
 def leaf_layers(module: nn.Module) -> list[tuple[str, tuple[int, ...]]]:
@@ -166,25 +166,16 @@ def test_plans_use_the_scheduled_horizon_and_std_floor(monkeypatch):
 
 
 def make_batch(horizon: int, batch_size: int, large_values: bool = True) -> PrioritizedSequenceReplayBufferSamples:
-    """Random windows of Pendulum shapes, with a termination and (large_values) errors beyond the clamps at 1e4."""
-    rng = np.random.default_rng(0)
-    observations = rng.normal(size=(horizon + 1, batch_size, 3))
-    rewards = rng.normal(size=(horizon, batch_size, 1))
+    """Random windows, with a termination, importance weights and (large_values) errors beyond the clamps at 1e4."""
+    windows = random_windows(horizon, batch_size)
+    observations, rewards, terminations = windows.observations.clone(), windows.rewards.clone(), windows.terminations.clone()
     if large_values:
         rewards[0, 0] = 2e4  # sample 0: its value error and squared reward error exceed 1e4
         observations[1:, 2] *= 1e4  # sample 2: far-away next latents, a consistency error beyond 1e4
-    terminations = np.zeros((horizon, batch_size, 1))
     terminations[-1, 1] = 1.0  # the window of sample 1 ends with a termination
-    return PrioritizedSequenceReplayBufferSamples(
-        observations=th.tensor(observations, dtype=th.float32),
-        actions=th.tensor(rng.uniform(-1, 1, size=(horizon, batch_size, 1)), dtype=th.float32),
-        rewards=th.tensor(rewards, dtype=th.float32),
-        terminations=th.tensor(terminations, dtype=th.float32),
-        planner_means=th.zeros(horizon, batch_size, 1),
-        planner_stds=th.ones(horizon, batch_size, 1),
-        weights=th.tensor(rng.uniform(0.2, 1.0, size=(batch_size, 1)), dtype=th.float32),
-        indices=np.arange(batch_size),
-    )
+    weights = th.tensor(np.random.default_rng(1).uniform(0.2, 1.0, size=(batch_size, 1)), dtype=th.float32)
+    windows = windows._replace(observations=observations, rewards=rewards, terminations=terminations)
+    return PrioritizedSequenceReplayBufferSamples(*windows, weights=weights, indices=np.arange(batch_size))
 
 
 def reference_update(model: TDMPC, batch: PrioritizedSequenceReplayBufferSamples) -> dict[str, th.Tensor]:
@@ -373,25 +364,6 @@ def test_save_load_same_actions_schedules_and_learning_after_load(tmp_path):
     assert TDMPC.load(tmp_path / "tdmpc", learning_starts=7).learning_starts == 7
 
 
-def run(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
-    model = TDMPC("MlpPolicy", "Pendulum-v1", seed=seed, **small_tdmpc_kwargs())
-    model.learn(70)
-    actions, _ = model.predict(np.linspace(-1, 1, 9, dtype=np.float32).reshape(3, 3))
-    return [p.detach().clone().numpy() for p in model.policy.parameters()], actions
-
-
-def test_same_seed_same_run():
-    th.use_deterministic_algorithms(True)
-    try:
-        (params_a, actions_a), (params_b, actions_b), (params_c, _) = run(4), run(4), run(5)
-    finally:
-        th.use_deterministic_algorithms(False)
-    for a, b in zip(params_a, params_b, strict=True):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(actions_a, actions_b)
-    assert any(not np.array_equal(a, c) for a, c in zip(params_a, params_c, strict=True))
-
-
 def test_callbacks_tensorboard_and_train_metrics(tmp_path):
     pytest.importorskip("tensorboard")
     evaluation = EvalCallback(
@@ -431,6 +403,21 @@ def test_vector_envs_dict_and_image_observations_and_the_uniform_buffer():
     uniform = TDMPC("MlpPolicy", "Pendulum-v1", replay_buffer_class=SequenceReplayBuffer, **small_tdmpc_kwargs())
     uniform.learn(60)
     assert type(uniform.replay_buffer) is SequenceReplayBuffer and uniform._n_updates == 50 + 9
+
+
+def test_acting_with_the_policy_alone(monkeypatch):
+    """mpc=False: learn executes the noisy policy and stores its distribution, predict the deterministic tanh(pi(z))."""
+    model = TDMPC("MlpPolicy", "Pendulum-v1", mpc=False, seed=0, **small_tdmpc_kwargs(learning_starts=20))
+    monkeypatch.setattr(sb3_tdmpc.common.policies, "plan", lambda *args, **kwargs: pytest.fail("planned with mpc=False"))
+    model.learn(40)
+    np.testing.assert_array_equal(model.replay_buffer.planner_stds[20:40, 0], np.float32(0.05))  # the policy noise
+    obs = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    action, state = model.predict(obs, state=np.ones((4, 5, 1), np.float32), deterministic=True)
+    told = model.policy.world_model
+    with th.no_grad():
+        expected = model.policy.unscale_action(told.pi(told.encode(th.as_tensor(obs))).numpy())
+    np.testing.assert_allclose(action, expected, rtol=1e-6, atol=1e-6)
+    assert np.all(state == 0)
 
 
 def test_episodic_env_runs_with_terminations():

@@ -5,6 +5,7 @@ acting by planning with the warm start carried per env, logging, and the save/lo
 its own settings, world model and update.
 """
 
+import inspect
 import io
 import pathlib
 import time
@@ -42,6 +43,19 @@ SETTING_RANGES = {
 }
 
 
+def base_arguments(arguments: dict[str, Any], **overrides: Any) -> dict[str, Any]:
+    """
+    The arguments of :class:`TDMPCBase`'s constructor, taken by name from a subclass constructor's ``locals()`` (the
+    subclasses take them under the same names, with their own defaults and documentation).
+
+    :param arguments: ``locals()`` at the start of the subclass constructor
+    :param overrides: values passed instead of the subclass's (e.g. settings resolved later in ``_setup_model``)
+    :return: keyword arguments for ``TDMPCBase.__init__``
+    """
+    names = list(inspect.signature(TDMPCBase.__init__).parameters)[1:]
+    return {**{name: arguments[name] for name in names}, **overrides}
+
+
 class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
     """
     Base class of the TD-MPC family's SB3 algorithms (:class:`~sb3_tdmpc.TDMPC2`, :class:`~sb3_tdmpc.TDMPC`).
@@ -61,6 +75,8 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
     :param gradient_steps: updates per rollout (-1: as many as env steps collected)
     :param horizon: planning horizon and length of the training sub-trajectories (fixed once the model is built: the
         replay buffer stores windows of this length)
+    :param mpc: act by planning (True), or with the world model's policy alone (False): see :meth:`predict` and
+        :meth:`_exploration_action`
     :param precision: dtype of the matrix products: "float32", "bfloat16" or "auto" (see
         :mod:`~sb3_tdmpc.common.precision`)
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
@@ -98,6 +114,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         train_freq: int | tuple[int, str],
         gradient_steps: int,
         horizon: int,
+        mpc: bool,
         precision: str,
         action_noise: ActionNoise | None,
         replay_buffer_class: type[ReplayBuffer] | None,
@@ -137,6 +154,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             supported_action_spaces=(spaces.Box,),
         )
         self.horizon = horizon
+        self.mpc = mpc
         self.precision = precision
         # Updates done of the burst of `learning_starts` updates at the end of the seed phase (once per model).
         self.seed_updates_completed = 0
@@ -172,6 +190,8 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not valid(value):
                 auto = "'auto' or " if setting in self.AUTO_SETTINGS else ""
                 raise ValueError(f"{setting}={value!r}: use {auto}a number {expected}.")
+        if not isinstance(self.mpc, bool | np.bool_):
+            raise ValueError(f"mpc={self.mpc!r}: use True (plan) or False (act with the policy prior).")
         if not 0 < self.tau <= 1:
             raise ValueError(f"tau={self.tau!r} must be in (0, 1] (the Polyak rate of the target network).")
         self._check_action_noise()
@@ -289,6 +309,26 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             self._warm_start_mean = None
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Plan actions with the model's planner, or act with the world model's policy when ``self.mpc`` is False (see
+        :meth:`~sb3_tdmpc.common.policies.PlanningPolicy.predict`).
+
+        :param observation: observation(s)
+        :param state: warm-start means returned by the previous call (None at the start)
+        :param episode_start: which environments start a new episode
+        :param deterministic: evaluation action (no exploration noise, fixed random stream; the policy's deterministic
+            action without planning)
+        :return: actions and the next state
+        """
+        return self.policy.predict(observation, state, episode_start, deterministic, mpc=self.mpc)
+
     def _sample_action(
         self,
         learning_starts: int,
@@ -314,10 +354,16 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
 
     def _exploration_action(self, obs_tensor: Any, n_envs: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """
-        Plan with exploration noise, carrying the warm start per env.
+        Plan with exploration noise, carrying the warm start per env; or, when ``self.mpc`` is False, a sample of the
+        world model's policy (its own exploration, as the official TD-MPC2 code's ``act()`` with ``mpc=False``),
+        recorded with the policy's distribution as the planner statistics.
 
-        :return: the actions in [-1, 1], and the planner's mean and std of the first action
+        :return: the actions in [-1, 1], and the planner's (or the policy's) mean and std of the first action
         """
+        if not self.mpc:
+            prior = self.policy.prior_action(obs_tensor)
+            self._warm_start_mean = None  # no plan to continue: planning again starts as at an episode start
+            return prior.action, prior.mean, prior.std
         start = time.perf_counter()
         warm_start = self.policy.warm_start_from_state(self._warm_start_mean, n_envs, self._last_episode_starts)
         result = self.policy.plan(obs_tensor, warm_start, explore=True)

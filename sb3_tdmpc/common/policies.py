@@ -3,7 +3,9 @@ What the policies of the TD-MPC family share: SB3's observation checks and prepr
 :func:`~sb3_tdmpc.common.planner.plan` behind SB3's ``predict``, the warm-start mean carried in the ``state``.
 """
 
-from typing import Any, ClassVar
+import dataclasses
+import inspect
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch as th
@@ -102,13 +104,23 @@ def with_fused_step(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs:
     return {**optimizer_kwargs, "fused": True}
 
 
+class PriorAction(NamedTuple):
+    """The policy's own action at a batch of observations, for acting without planning (``mpc=False``)."""
+
+    action: th.Tensor  # a sample with the policy's exploration, in [-1, 1], (n, action_dim)
+    mean: th.Tensor  # the deterministic action, in [-1, 1], (n, action_dim)
+    std: th.Tensor  # its spread, bounded like the planner's std: stored as the planner statistics, (n, action_dim)
+
+
 class PlanningPolicy(BasePolicy):
     """
     Base of the TD-MPC family's policies: a latent world model (``world_model``, with ``encode`` and the planner's
     :class:`~sb3_tdmpc.common.planner.PlanningModel` interface) planned over by
     :func:`~sb3_tdmpc.common.planner.plan`. ``predict`` plans one action per environment; the state it returns is
     the warm-start mean of every environment (n_envs, horizon, action_dim), reset to zeros where ``episode_start`` is
-    true. Subclasses build ``world_model``, ``planner_config``, ``optimizer`` and ``pi_optimizer``.
+    true; with ``mpc=False`` it acts with the world model's policy alone (:meth:`prior_action`). Subclasses build
+    ``world_model``, ``planner_config``, ``optimizer`` and ``pi_optimizer``, define :meth:`prior_action`, and keep every
+    constructor argument as the attribute of the same name (``policy.save()`` stores them to rebuild the policy).
     """
 
     policy_name: ClassVar[str] = "MlpPolicy"
@@ -124,6 +136,14 @@ class PlanningPolicy(BasePolicy):
     def precision(self) -> str:
         """The dtype of the world model's matrix products, "float32" or "bfloat16"."""
         return self.world_model.precision
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        """Every constructor argument from its attribute (the planner settings as a dict), to rebuild the policy."""
+        data = super()._get_constructor_parameters()
+        data.update(lr_schedule=self._dummy_schedule, planner_config=dataclasses.asdict(self.planner_config))
+        arguments = list(inspect.signature(type(self).__init__).parameters)[1:]
+        data.update({name: getattr(self, name) for name in arguments if name not in data})
+        return data
 
     def set_precision(self, precision: str) -> None:
         """
@@ -173,6 +193,15 @@ class PlanningPolicy(BasePolicy):
                 horizon=self.planning_horizon,
                 min_std=self.planning_min_std,
             )
+
+    def prior_action(self, obs: PyTorchObs) -> PriorAction:
+        """
+        The world model's policy at the observations, without planning.
+
+        :param obs: batched observations as tensors on the policy's device
+        :return: a sample, the deterministic action and the spread (:class:`PriorAction`)
+        """
+        raise NotImplementedError
 
     def initial_state(self, n_envs: int) -> np.ndarray:
         """Warm-start means of ``n_envs`` environments at episode start (zeros)."""
@@ -227,17 +256,26 @@ class PlanningPolicy(BasePolicy):
         state: np.ndarray | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
+        mpc: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
         """
-        Plan actions (MPPI, or CEM).
+        Plan actions (MPPI, or CEM), or act with the world model's policy alone.
 
         :param observation: observation(s), single or batched
         :param state: warm-start means returned by the previous call (None at the start)
         :param episode_start: which environments start a new episode (their warm start is reset)
-        :param deterministic: evaluation mode: no exploration noise and a fixed random stream
+        :param deterministic: evaluation mode: no exploration noise and a fixed random stream; without planning, the
+            policy's deterministic action instead of a sample
+        :param mpc: plan (True), or act with the policy alone (False: no planning, so no planner time). The ``state``
+            is checked either way; without planning the returned state is zeros of the same shape (the warm start of a
+            fresh episode, as no plan was made), so callers pass it back unchanged whichever way they act
         :return: actions in the action space's bounds, and the next state (n_envs, horizon, action_dim)
         """
         obs_tensor, vectorized_env, warm_start = self._prepare_predict(observation, state, episode_start)
+        if not mpc:
+            prior = self.prior_action(obs_tensor)
+            action = prior.mean if deterministic else prior.action
+            return self._env_actions(action, vectorized_env), th.zeros_like(warm_start).cpu().numpy()
         result = self.plan(obs_tensor, warm_start, explore=not deterministic, deterministic=deterministic)
         return self._env_actions(result.action, vectorized_env), result.warm_start_mean.cpu().numpy()
 

@@ -210,17 +210,10 @@ class PrioritizedSequenceReplayBuffer(_PrioritizedWindowMixin, SequenceReplayBuf
     """
     :class:`~sb3_tdmpc.common.buffers.SequenceReplayBuffer` with prioritized replay of its windows (see the module
     docstring); TD-MPC's default buffer, and usable by TDMPC2 with ``replay_buffer_class=PrioritizedSequenceReplayBuffer``.
+    It takes the arguments of ``SequenceReplayBuffer`` (``buffer_size``, ``observation_space``, ``action_space``,
+    ``device``, ``n_envs``, ``optimize_memory_usage``, ``handle_timeout_termination``, ``horizon``,
+    ``random_action_std``), and:
 
-    :param buffer_size: Max number of transitions in the buffer (all envs together)
-    :param observation_space: Observation space (not ``Dict``, see :class:`DictPrioritizedSequenceReplayBuffer`)
-    :param action_space: Action space
-    :param device: PyTorch device
-    :param n_envs: Number of parallel environments
-    :param optimize_memory_usage: Not supported, must be False
-    :param handle_timeout_termination: Handle timeout termination (due to timelimit) separately: a timeout ends a
-        window but is not a termination. When False, every done is a termination.
-    :param horizon: Number of transitions per window (``H``)
-    :param random_action_std: Planner std stored for transitions added without planner statistics
     :param alpha: priority exponent (0: uniform sampling)
     :param beta: importance-weight exponent (0: no correction)
     """
@@ -228,24 +221,9 @@ class PrioritizedSequenceReplayBuffer(_PrioritizedWindowMixin, SequenceReplayBuf
 
 class DictPrioritizedSequenceReplayBuffer(_PrioritizedWindowMixin, DictSequenceReplayBuffer):
     """
-    :class:`~sb3_tdmpc.common.buffers.DictSequenceReplayBuffer` with prioritized replay of its windows.
-
-    :param buffer_size: Max number of transitions in the buffer (all envs together)
-    :param observation_space: Dict observation space
-    :param action_space: Action space
-    :param device: PyTorch device
-    :param n_envs: Number of parallel environments
-    :param optimize_memory_usage: Not supported, must be False
-    :param handle_timeout_termination: Handle timeout termination (due to timelimit) separately: a timeout ends a
-        window but is not a termination. When False, every done is a termination.
-    :param horizon: Number of transitions per window (``H``)
-    :param random_action_std: Planner std stored for transitions added without planner statistics
-    :param alpha: priority exponent (0: uniform sampling)
-    :param beta: importance-weight exponent (0: no correction)
+    :class:`~sb3_tdmpc.common.buffers.DictSequenceReplayBuffer` with prioritized replay of its windows: the arguments of
+    ``DictSequenceReplayBuffer``, and ``alpha`` and ``beta`` as :class:`PrioritizedSequenceReplayBuffer`.
     """
-
-
-PRIORITIZED_BUFFER_CLASSES = (PrioritizedSequenceReplayBuffer, DictPrioritizedSequenceReplayBuffer)
 
 
 def importance_weights(batch: Any) -> th.Tensor | None:

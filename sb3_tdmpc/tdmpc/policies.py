@@ -1,7 +1,6 @@
 """TD-MPC policies: the TOLD world model (and its EMA target) plus planning behind SB3's ``predict``."""
 
 import copy
-import dataclasses
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -9,14 +8,14 @@ from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.layers import Linear, elu_linear, elu_mlp, mlp_on_cat, normed_linear, set_matmul_dtype
 from sb3_tdmpc.common.planner import MPPIConfig
-from sb3_tdmpc.common.policies import PlanningPolicy, check_observation_space, with_fused_step
-from sb3_tdmpc.common.precision import DTYPES
+from sb3_tdmpc.common.policies import PlanningPolicy, PriorAction, check_observation_space, with_fused_step
+from sb3_tdmpc.common.precision import DTYPES, reuse_weight_casts
 
 
 def q_function(in_dim: int, mlp_dim: int) -> nn.Sequential:
@@ -268,24 +267,15 @@ class TDMPCPolicy(PlanningPolicy):
         self.world_model.set_precision(precision)
         self.target_world_model.set_precision(precision)
 
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        data.update(
-            lr_schedule=self._dummy_schedule,
-            latent_dim=self.latent_dim,
-            mlp_dim=self.mlp_dim,
-            enc_dim=self.enc_dim,
-            policy_noise_std=self.policy_noise_std,
-            policy_noise_clip=self.policy_noise_clip,
-            precision=self.precision,
-            planner_config=dataclasses.asdict(self.planner_config),
-            planning_horizon=self.planning_horizon,
-            planning_min_std=self.planning_min_std,
-            num_channels=self.num_channels,
-            optimizer_class=self.optimizer_class,
-            optimizer_kwargs=self.optimizer_kwargs,
-        )
-        return data
+    def prior_action(self, obs: PyTorchObs) -> PriorAction:
+        """
+        The TOLD policy without planning: a sample with the policy noise (``policy_noise_std``, clipped), the
+        deterministic ``tanh(pi(z))``, and the noise std as the spread.
+        """
+        with th.no_grad(), reuse_weight_casts():
+            z = self.world_model.encode(self.preprocess(obs))
+            mean = self.world_model.pi(z)
+            return PriorAction(self.world_model.policy_action(z), mean, th.full_like(mean, self.policy_noise_std))
 
     @th.no_grad()
     def soft_update_target(self, tau: float) -> None:

@@ -9,7 +9,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_tdmpc.common.base import TDMPCBase
+from sb3_tdmpc.common.base import TDMPCBase, base_arguments
 from sb3_tdmpc.common.env_util import episode_length
 from sb3_tdmpc.common.planner import LinearSchedule, MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
@@ -85,6 +85,9 @@ class TDMPC(TDMPCBase):
         number; None: the official ``linear(0.5, min_std, 25000)``
     :param planner: "mppi" (the official weighting) or "cem" (the elites weighted equally, see
         :func:`~sb3_tdmpc.common.planner.plan`)
+    :param mpc: act by planning (True, TD-MPC) or with the TOLD policy alone (False, as TDMPC2's option; the official
+        TD-MPC code has none): ``learn`` then executes the policy's action with its noise after the seed phase, and
+        ``predict`` the deterministic ``tanh(pi(z))`` (``deterministic=True``) or a noisy one. A plain attribute
     :param precision: dtype of the matrix products: "float32", "bfloat16" (bfloat16 inputs, float32 accumulation and
         everything else float32) or "auto" (bfloat16 where the device multiplies it natively), see
         :mod:`~sb3_tdmpc.common.precision`
@@ -144,6 +147,7 @@ class TDMPC(TDMPCBase):
         max_std: float = 2.0,
         std_schedule: str | float | None = None,
         planner: str = "mppi",
+        mpc: bool = True,
         precision: str = "float32",
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -157,30 +161,8 @@ class TDMPC(TDMPCBase):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=0,  # resolved from `learning_starts` in _setup_model
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            horizon=horizon,
-            precision=precision,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-        )
+        # learning_starts is resolved from its setting in _setup_model
+        super().__init__(**base_arguments(locals(), learning_starts=0))
         self.learning_starts_setting = learning_starts
         self.target_update_interval = target_update_interval
         self.horizon_schedule = horizon_schedule

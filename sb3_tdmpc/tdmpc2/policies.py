@@ -1,7 +1,6 @@
 """TD-MPC2 policies: the world model plus MPPI planning behind SB3's ``predict`` interface."""
 
 import copy
-import dataclasses
 from typing import Any, ClassVar
 
 import numpy as np
@@ -14,7 +13,13 @@ from torch import nn
 from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.layers import set_matmul_dtype
 from sb3_tdmpc.common.planner import MPPIConfig
-from sb3_tdmpc.common.policies import PlanningPolicy, check_observation_space, preprocess_entry, with_fused_step
+from sb3_tdmpc.common.policies import (
+    PlanningPolicy,
+    PriorAction,
+    check_observation_space,
+    preprocess_entry,
+    with_fused_step,
+)
 from sb3_tdmpc.common.precision import reuse_weight_casts
 from sb3_tdmpc.common.world_model import PolicySample, WorldModel
 
@@ -253,34 +258,6 @@ class TDMPC2Policy(PlanningPolicy):
         """The observation-space-specific part of the encoder (vectors and dicts of vectors)."""
         return StateEncoder(self.observation_space, self.enc_dim, self.num_enc_layers)  # type: ignore[arg-type]
 
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        data.update(
-            lr_schedule=self._dummy_schedule,
-            model_size=self.model_size,
-            latent_dim=self.latent_dim,
-            mlp_dim=self.mlp_dim,
-            enc_dim=self.enc_dim,
-            num_enc_layers=self.num_enc_layers,
-            num_q=self.num_q,
-            dropout=self.dropout,
-            simnorm_dim=self.simnorm_dim,
-            num_bins=self.num_bins,
-            vmin=self.vmin,
-            vmax=self.vmax,
-            log_std_min=self.log_std_min,
-            log_std_max=self.log_std_max,
-            episodic=self.episodic,
-            enc_lr_scale=self.enc_lr_scale,
-            precision=self.precision,
-            planner_config=dataclasses.asdict(self.planner_config),
-            num_channels=self.num_channels,
-            optimizer_class=self.optimizer_class,
-            optimizer_kwargs=self.optimizer_kwargs,
-            pi_optimizer_kwargs=self.pi_optimizer_kwargs,
-        )
-        return data
-
     def act_with_prior(self, obs: PyTorchObs) -> PolicySample:
         """
         The policy prior at the observations, without planning (``mpc=False``).
@@ -291,6 +268,15 @@ class TDMPC2Policy(PlanningPolicy):
         """
         with th.no_grad(), reuse_weight_casts():
             return self.world_model.pi(self.world_model.encode(self.preprocess(obs)))
+
+    def prior_action(self, obs: PyTorchObs) -> PriorAction:
+        """
+        :meth:`act_with_prior` as a :class:`~sb3_tdmpc.common.policies.PriorAction`: the prior's sample, the tanh of
+        its Gaussian mean, and its Gaussian std bounded like the planner's (the TD-M(PC)^2 statistics).
+        """
+        prior = self.act_with_prior(obs)
+        std = prior.log_std.exp().clamp(self.planner_config.min_std, self.planner_config.max_std)
+        return PriorAction(prior.action, prior.mean, std)
 
     def make_actor(self, vec_normalize: VecNormalize | None = None, device: th.device | str = "cpu") -> PriorActor:
         """
@@ -304,34 +290,6 @@ class TDMPC2Policy(PlanningPolicy):
         :return: the actor, in eval mode, without gradients
         """
         return PriorActor(self, vec_normalize).to(device)
-
-    def predict(  # type: ignore[override]
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: np.ndarray | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-        mpc: bool = True,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """
-        Plan actions (MPPI, or CEM), or act with the policy prior.
-
-        :param observation: observation(s), single or batched
-        :param state: warm-start means returned by the previous call (None at the start)
-        :param episode_start: which environments start a new episode (their warm start is reset)
-        :param deterministic: evaluation mode: no exploration noise and a fixed random stream; without planning, the
-            prior's mean instead of a sample
-        :param mpc: plan (True), or act with the policy prior alone (False: no planning, so no planner time). The
-            ``state`` is checked either way; without planning the returned state is zeros of the same shape (the warm
-            start of a fresh episode, as no plan was made), so callers pass it back unchanged whichever way they act
-        :return: actions in the action space's bounds, and the next state (n_envs, horizon, action_dim)
-        """
-        if mpc:
-            return super().predict(observation, state, episode_start, deterministic)
-        obs_tensor, vectorized_env, warm_start = self._prepare_predict(observation, state, episode_start)
-        prior = self.act_with_prior(obs_tensor)
-        action = prior.mean if deterministic else prior.action
-        return self._env_actions(action, vectorized_env), th.zeros_like(warm_start).cpu().numpy()
 
 
 class TDMPC2MultiInputPolicy(TDMPC2Policy):

@@ -10,7 +10,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_tdmpc.common.base import TDMPCBase
+from sb3_tdmpc.common.base import TDMPCBase, base_arguments
 from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
 from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length, is_gymnasium_mujoco
 from sb3_tdmpc.common.planner import MPPIConfig
@@ -164,30 +164,8 @@ class TDMPC2(TDMPCBase):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=0,  # resolved from `learning_starts` in _setup_model
-            batch_size=batch_size,
-            tau=tau,
-            gamma=0.99,  # resolved from `gamma` in _setup_model
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            horizon=horizon,
-            precision=precision,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-        )
+        # learning_starts and gamma are resolved from their settings in _setup_model
+        super().__init__(**base_arguments(locals(), learning_starts=0, gamma=0.99))
         # What the user asked for ("auto" or a value); the values used are resolved from the env in _setup_model.
         self.learning_starts_setting = learning_starts
         self.gamma_setting = gamma
@@ -211,7 +189,6 @@ class TDMPC2(TDMPCBase):
         self.min_std = min_std
         self.max_std = max_std
         self.planner = planner
-        self.mpc = mpc
         self.policy_constraint = policy_constraint
         self.prior_coef = prior_coef
         self.constraint_q_scale_threshold = constraint_q_scale_threshold
@@ -223,8 +200,6 @@ class TDMPC2(TDMPCBase):
         super()._check_settings()
         if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
             raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
-        if not isinstance(self.mpc, bool | np.bool_):
-            raise ValueError(f"mpc={self.mpc!r}: use True (plan) or False (act with the policy prior).")
 
     def _resolve_settings(self) -> None:
         """
@@ -283,39 +258,6 @@ class TDMPC2(TDMPCBase):
         super()._setup_model()
         if self.compile:
             self.policy.world_model.compile()
-
-    def predict(  # type: ignore[override]
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: np.ndarray | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """
-        Plan actions with the model's planner, or act with the policy prior when ``self.mpc`` is False (see
-        :meth:`TDMPC2Policy.predict`).
-
-        :param observation: observation(s)
-        :param state: warm-start means returned by the previous call (None at the start)
-        :param episode_start: which environments start a new episode
-        :param deterministic: evaluation action (no exploration noise, fixed random stream; the prior's mean without
-            planning)
-        :return: actions and the next state
-        """
-        return self.policy.predict(observation, state, episode_start, deterministic, mpc=self.mpc)
-
-    def _exploration_action(self, obs_tensor: Any, n_envs: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """
-        Planning with exploration noise (:meth:`TDMPCBase._exploration_action`); or, when ``self.mpc`` is False, a
-        sample of the policy prior (its own exploration, as the official code's ``act()`` with ``mpc=False``), recorded
-        for TD-M(PC)^2 with the prior's distribution as the planner statistics.
-        """
-        if self.mpc:
-            return super()._exploration_action(obs_tensor, n_envs)
-        prior = self.policy.act_with_prior(obs_tensor)
-        self._warm_start_mean = None  # no plan to continue: planning again starts as at an episode start
-        # The prior's Gaussian std, bounded like the planner's, stands in for the planner's std.
-        return prior.action, prior.mean, prior.log_std.exp().clamp(self.min_std, self.max_std)
 
     def _record_train_state(self) -> None:
         self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
