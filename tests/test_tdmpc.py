@@ -139,6 +139,10 @@ def test_schedules_against_the_official_linear_schedule():
     custom.num_timesteps = 75
     custom._on_step()
     assert (custom.policy.planning_horizon, custom.policy.planning_min_std) == (4, 0.2)  # min(4, 5.0), constant std
+    # a schedule changed on a built model applies from the next learn(), whose step count starts at 0 again
+    custom.horizon_schedule = "linear(3, 3, 1)"
+    custom.learn(1)
+    assert custom.policy.planning_horizon == 3 and custom.num_timesteps == 1
     # the defaults follow horizon and min_std, as the official config's ${horizon} and ${min_std}
     assert TDMPC("MlpPolicy", "Pendulum-v1", horizon=3, min_std=0.1, **small_tdmpc_kwargs())._std_schedule.final == 0.1
     assert LinearSchedule.parse("0.3") == LinearSchedule(0.3, 0.3, 1.0)

@@ -198,6 +198,10 @@ class TDMPC(TDMPCBase):
             self.learning_starts = int(self.learning_starts_setting)
         elif self.env is not None:
             self.learning_starts = min(OFFICIAL_SEED_STEPS, max(MIN_SEED_STEPS, SEED_EPISODES * episode_length(self.env)))
+        self._parse_schedules()
+
+    def _parse_schedules(self) -> None:
+        """The horizon and std schedules from their settings (None: the official defaults), checked."""
         horizon_schedule = LinearSchedule.parse(
             f"linear(1, {self.horizon}, 25000)" if self.horizon_schedule is None else self.horizon_schedule
         )
@@ -250,6 +254,13 @@ class TDMPC(TDMPCBase):
     def _setup_model(self) -> None:
         super()._setup_model()
         self._update_schedules()
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        # Schedules changed on the model since it was built apply, from the (possibly reset) step count.
+        self._parse_schedules()
+        result = super()._setup_learn(*args, **kwargs)
+        self._update_schedules()
+        return result
 
     def _on_step(self) -> None:
         """After every env step (SB3's hook): the schedules move on with ``num_timesteps``."""
