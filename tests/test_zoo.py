@@ -41,8 +41,19 @@ TDMPC2_TINY = [
     "batch_size:8",
     "buffer_size:2000",
 ]
+TDMPC_TINY = [
+    "-params",
+    "policy_kwargs:dict(latent_dim=16, mlp_dim=32, enc_dim=32)",
+    "num_samples:40",
+    "num_elites:4",
+    "iterations:1",
+    "learning_starts:50",
+    "batch_size:8",
+    "buffer_size:2000",
+]
 SAC_TINY = ["-params", "policy_kwargs:dict(net_arch=[32, 32])", "learning_starts:50", "batch_size:32", "buffer_size:2000"]
-TINY = {"tdmpc2": TDMPC2_TINY, "sac": SAC_TINY}
+TINY = {"tdmpc2": TDMPC2_TINY, "tdmpc": TDMPC_TINY, "sac": SAC_TINY}
+ALGO_NAMES = list(TINY)
 
 # The env ids the issue asks the yml files to cover.
 YML_ENV_IDS = [
@@ -109,10 +120,10 @@ def test_algorithms_registered_in_the_zoo():
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
     from rl_zoo3.utils import ALGOS
 
-    from sb3_tdmpc import TDMPC2
+    from sb3_tdmpc import TDMPC, TDMPC2
 
     zoo_argv([])
-    assert ALGOS["tdmpc2"] is TDMPC2
+    assert ALGOS["tdmpc2"] is TDMPC2 and ALGOS["tdmpc"] is TDMPC
     assert HYPERPARAMS_SAMPLER["tdmpc2"] is sample_tdmpc2_params
     assert HYPERPARAMS_CONVERTER["tdmpc2"] is convert_tdmpc2_params
     assert ALGOS["sac"].__name__ == "SAC"
@@ -140,8 +151,8 @@ def test_tdmpc2_sampler():
 
 def test_yml_files_cover_the_same_env_ids():
     assert (REPO_ROOT / "zoo_hyperparams").resolve() == HYPERPARAMS_DIR.resolve()
-    configs = {algo: yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text()) for algo in ("tdmpc2", "sac")}
-    assert set(configs["tdmpc2"]) == set(configs["sac"]) == set(YML_ENV_IDS)
+    configs = {algo: yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text()) for algo in ALGO_NAMES}
+    assert set(configs["tdmpc2"]) == set(configs["tdmpc"]) == set(configs["sac"]) == set(YML_ENV_IDS)
     for algo, config in configs.items():
         for env_id, hyperparams in config.items():
             assert {"n_timesteps", "policy"} <= set(hyperparams), f"{algo} {env_id}"
@@ -151,15 +162,17 @@ def test_yml_files_cover_the_same_env_ids():
         hyperparams = configs["tdmpc2"][env_id]
         if env_id.startswith(("dmc/", "mw/")):
             assert hyperparams["episodic"] is False
-        assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"], env_id
+        assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"] == configs["tdmpc"][env_id]["n_timesteps"]
+    # the official per-task settings of TD-MPC (cfgs/tasks/humanoid.yaml, dog.yaml)
+    assert configs["tdmpc"]["dmc/humanoid-walk-v0"]["iterations"] == 12
+    assert configs["tdmpc"]["dmc/dog-run-v0"]["batch_size"] == 2048
 
 
-def test_tdmpc2_yml_keys_are_constructor_arguments():
-    from sb3_tdmpc import TDMPC2
-
+@pytest.mark.parametrize("algo", ["tdmpc2", "tdmpc"])
+def test_yml_keys_are_constructor_arguments(algo: str):
     zoo_keys = {"n_timesteps", "policy", "monitor_kwargs", "env_wrapper", "normalize", "n_envs", "frame_stack"}
-    arguments = set(inspect.signature(TDMPC2.__init__).parameters)
-    for env_id, hyperparams in yaml.safe_load((HYPERPARAMS_DIR / "tdmpc2.yml").read_text()).items():
+    arguments = set(inspect.signature(getattr(sb3_tdmpc, algo.upper()).__init__).parameters)
+    for env_id, hyperparams in yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text()).items():
         assert set(hyperparams) - zoo_keys <= arguments, env_id
 
 
@@ -176,7 +189,7 @@ def test_yml_env_ids_are_registered():
 # --- Training command (subprocess, like rl-zoo's tests/test_train.py) ---
 
 
-@pytest.mark.parametrize("algo", ["tdmpc2", "sac"])
+@pytest.mark.parametrize("algo", ALGO_NAMES)
 def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     common = ["--algo", algo, "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "100", "--eval-episodes", "2"]
     result = train(
@@ -202,7 +215,7 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     with np.load(run / "evaluations.npz") as log:
         assert list(log["timesteps"]) == [100, 200] and log["results"].shape == (2, 2)
     config = yaml.load((run / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
-    assert config["batch_size"] == (8 if algo == "tdmpc2" else 32)
+    assert config["batch_size"] == (32 if algo == "sac" else 8)
     args = yaml.load((run / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
     assert args["conf_file"] == str(HYPERPARAMS_DIR / f"{algo}.yml")
 
@@ -211,7 +224,7 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     assert_zoo_run(tmp_path / "logs" / algo / "Pendulum-v1_2", "Pendulum-v1")
 
 
-@pytest.mark.parametrize("algo", ["tdmpc2", "sac"])
+@pytest.mark.parametrize("algo", ALGO_NAMES)
 def test_enjoy(tmp_path: Path, algo: str):
     train("--algo", algo, "--env", "Pendulum-v1", "-f", "logs", "-n", "100", "--eval-freq", "-1", *TINY[algo], cwd=tmp_path)
     result = run_module("sb3_tdmpc.enjoy", "--algo", algo, "--env", "Pendulum-v1", "--no-render", "-n", "250", cwd=tmp_path)
@@ -242,7 +255,7 @@ def test_enjoy_load_overrides(tmp_path: Path):
     assert "Episode Reward" in result.stdout
 
 
-@pytest.mark.parametrize("algo", ["tdmpc2", "sac"])
+@pytest.mark.parametrize("algo", ALGO_NAMES)
 def test_missing_env_entry_is_a_clear_error(tmp_path: Path, algo: str):
     result = train("--algo", algo, "--env", "MountainCarContinuous-v0", "-n", "10", cwd=tmp_path, check=False)
     assert result.returncode != 0
@@ -349,9 +362,11 @@ def test_zoo_plot_scripts_read_the_runs_and_compare_output(sac_compare, monkeypa
 
 @pytest.mark.slow
 @pytest.mark.skipif(not HAS_DMC, reason="needs dm_control and shimmy (pip install sb3-tdmpc[envs])")
-def test_compare_tdmpc2_and_sac_on_dmc(tmp_path: Path):
-    compare = ["--algos", "tdmpc2", "sac", "--env", "dmc/cartpole-swingup-v0", "--seeds", "2", "-n", "200"]
+def test_compare_tdmpc_tdmpc2_and_sac_on_dmc(tmp_path: Path):
+    compare = ["--algos", "tdmpc", "tdmpc2", "sac", "--env", "dmc/cartpole-swingup-v0", "--seeds", "2", "-n", "200"]
     compare += ["--eval-freq", "100", "--eval-episodes", "1", "-f", "logs", "--paper-results", str(PAPER_RESULTS)]
-    compare += ["--algo-args", "tdmpc2", shlex.join(TDMPC2_TINY), "--algo-args", "sac", shlex.join(SAC_TINY)]
+    compare += [argument for algo in ALGO_NAMES for argument in ("--algo-args", algo, shlex.join(TINY[algo]))]
     result = run_module("sb3_tdmpc.compare", *compare, cwd=tmp_path)
-    check_compare_output(tmp_path, result, ["tdmpc2", "sac"], "dmc-cartpole-swingup-v0")
+    output = check_compare_output(tmp_path, result, ["tdmpc", "tdmpc2", "sac"], "dmc-cartpole-swingup-v0")
+    rows = [line.split("|")[1].strip() for line in (output / "results.md").read_text().splitlines() if line.startswith("|")]
+    assert "TD-MPC (paper)" in rows
