@@ -6,8 +6,8 @@ Each (algorithm, seed) is one ``python -m sb3_tdmpc.train`` run with the same ``
 folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) receives:
 
 - ``learning_curves.png``: mean eval return (or success rate), its band and each run (thin) per algorithm,
-  x = environment (agent) steps, with the published TD-MPC2 and SAC curves on the same axes when the task
-  is in the paper's results;
+  x = environment (agent) steps, with the published TD-MPC2 and SAC curves (and TD-MPC's when ``tdmpc`` is compared)
+  on the same axes when the task is in the paper's results;
 - ``results.md``: a markdown table of mean [band] at fixed steps, and the runs with their seed, training steps and
   evaluation settings as saved in their folders (``args.yml``, ``config.yml``, ``evaluations.npz``);
 - ``results.pkl``: the curves in the format of the zoo's ``all_plots -o`` output, so the zoo's
@@ -51,6 +51,8 @@ PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
 PACKAGE_DIR = Path(__file__).parent
 PAPER_RESULTS_DEFAULT = PACKAGE_DIR / "data" / "paper_results"
 PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3": "DreamerV3"}
+# Published curves drawn unless --paper-algos says otherwise, besides those of the compared algorithms.
+DEFAULT_PAPER_ALGOS = ("tdmpc2", "sac")
 
 # Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
 ENV_HYPERPARAMS = ("env_wrapper", "vec_env_wrapper", "normalize", "frame_stack", "env_kwargs", "n_envs")
@@ -102,9 +104,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--metric", choices=["auto", "reward", "success"], default="auto", help="auto: success when logged")
     parser.add_argument("--table-steps", type=int, nargs="+", help=f"Steps of the table (default: {MAX_TABLE_COLUMNS} evals)")
     parser.add_argument("--paper-results", type=Path, help=f"Published curves folder (default: ${PAPER_RESULTS_ENV_VAR})")
-    parser.add_argument("--paper-algos", nargs="*", default=["tdmpc2", "sac"], help="Published curves to draw")
+    parser.add_argument(
+        "--paper-algos",
+        nargs="*",
+        help="Published curves to draw (default: tdmpc2, sac and every compared algorithm that has published curves)",
+    )
     parser.add_argument("-o", "--output", type=Path, help="Output folder (default: <log-folder>/compare/<env>_<id>)")
     return parser.parse_args(argv)
+
+
+def paper_algos(args: argparse.Namespace) -> list[str]:
+    """:return: the algorithms whose published curves to draw: ``--paper-algos``, or the defaults and the compared ones"""
+    if args.paper_algos is not None:
+        return list(args.paper_algos)
+    compared = [algo for algo in args.algos if algo in PAPER_LABELS and algo not in DEFAULT_PAPER_ALGOS]
+    return [*DEFAULT_PAPER_ALGOS, *compared]
 
 
 def run_dir(log_folder: str, algo: str, env_name: EnvironmentName, run_id: int) -> Path:
@@ -427,7 +441,7 @@ def write_report(
     task = paper_task_name(args.env)
     paper_dir = paper_results_dir(args)
     if task is not None and paper_dir is not None:
-        paper = [c for algo in args.paper_algos if (c := load_paper_curves(paper_dir, algo, task, metric)) is not None]
+        paper = [c for algo in paper_algos(args) if (c := load_paper_curves(paper_dir, algo, task, metric)) is not None]
         shipped = paper_dir.resolve() == PAPER_RESULTS_DEFAULT.resolve()
         paper_source = portable_path(PAPER_RESULTS_DEFAULT, PACKAGE_DIR) if shipped else paper_dir.name
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from sb3_tdmpc.compare import Curves, confidence_band, draw_curves, format_cell, main
+from sb3_tdmpc.compare import PAPER_RESULTS_DEFAULT, Curves, confidence_band, draw_curves, format_cell, main
 
 ENV_ID = "Pendulum-v1"
 
@@ -163,3 +163,26 @@ def test_run_folders_of_the_current_folder_are_named(tmp_path: Path, monkeypatch
     main(["--algos", "sac", "--env", ENV_ID, "-f", ".", "--plot-only", "-o", "out"])
     results = read_results(tmp_path / "bench" / "out")
     assert f"- sac `bench/sac/{ENV_ID}_1`: seed 0" in results and "Runs in the log folder `bench`" in results
+
+
+def test_published_td_mpc_curves_are_drawn_when_tdmpc_is_compared(tmp_path: Path):
+    logs = tmp_path / "logs"
+    env_name = "dmc-cartpole-swingup-v0"
+    for algo in ("tdmpc", "tdmpc2", "sac"):
+        write_zoo_run(logs, algo, 1, [100.0, 300.0], seed=0, eval_freq=100_000, env_name=env_name)
+    common = ["--env", "dmc/cartpole-swingup-v0", "-f", str(logs), "--plot-only", "--seeds", "1"]
+
+    def paper_rows(*arguments: str) -> dict[str, str]:
+        output = tmp_path / f"out{len(list(tmp_path.iterdir()))}"
+        main([*common, *arguments, "-o", str(output)])
+        rows = [[cell.strip() for cell in line.split("|")[1:-1]] for line in read_results(output).splitlines()]
+        return {row[0]: row[2] for row in rows if row and row[0].endswith("(paper)")}
+
+    rows = paper_rows("--algos", "tdmpc", "tdmpc2", "sac")
+    assert list(rows) == ["TD-MPC2 (paper)", "SAC (paper)", "TD-MPC (paper)"]
+    # the shipped TD-MPC curve at step 100k: mean of the 3 published seeds
+    published = np.loadtxt(PAPER_RESULTS_DEFAULT / "tdmpc" / "cartpole-swingup.csv", delimiter=",", skiprows=1)
+    expected = published[published[:, 0] == 100_000, 1].mean()
+    assert rows["TD-MPC (paper)"].startswith(f"{expected:.1f} [")
+    assert list(paper_rows("--algos", "tdmpc2", "sac")) == ["TD-MPC2 (paper)", "SAC (paper)"]
+    assert list(paper_rows("--algos", "sac", "--paper-algos", "tdmpc")) == ["TD-MPC (paper)"]
