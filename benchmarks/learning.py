@@ -1,7 +1,8 @@
 """
-Learning benchmark: TDMPC2 (default settings, the zoo file's entry) and SB3's SAC (RL-Zoo hyperparameters) through
-the identical zoo pipeline of ``python -m sb3_tdmpc.compare`` (same seeds, evaluation and wrappers). Prints the mean
-evaluation return over seeds at every evaluation and writes the curves to JSON, next to compare's PNG and table.
+Learning benchmark: TDMPC2 (default settings, the zoo file's entry), SB3's SAC (RL-Zoo hyperparameters) and any
+other zoo algorithm (``--algos tdmpc tdmpc2 sac``) through the identical zoo pipeline of ``python -m sb3_tdmpc.compare``
+(same seeds, evaluation and wrappers). Prints the mean evaluation return over seeds at every evaluation and writes the
+curves to JSON, next to compare's PNG and table.
 
     python benchmarks/learning.py --env Pendulum-v1 --seeds 3 --steps 3000 --eval-freq 1000 --jobs 2
 

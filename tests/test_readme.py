@@ -18,12 +18,22 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 
 # Python blocks: budget literals -> cut values (each must occur in the README, so the cuts cannot silently go stale).
-PYTHON_CUTS = {"1_000_000": "300", "range(1000)": "range(5)", "eval_freq=10_000": "eval_freq=150"}
+PYTHON_CUTS = {
+    "1_000_000": "300",
+    "range(1000)": "range(5)",
+    "eval_freq=10_000": "eval_freq=150",
+    "learn(20_000)": "learn(300)",
+}
 # Training flags of the zoo-style commands -> cut values (added when missing).
 TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
-# Added to the -params of tdmpc2 runs (the zoo keeps only the last -params): a short seed phase and a small planner, so
-# that evaluations of 500- or 1000-step episodes take seconds.
-TDMPC2_BUDGET = "learning_starts:20 num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1"
+# Added to the -params of tdmpc2 and tdmpc runs (the zoo keeps only the last -params): a short seed phase and a small
+# planner, so that evaluations of 500- or 1000-step episodes take seconds.
+BUDGETS = {
+    "tdmpc2": "learning_starts:20 num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1",
+    "tdmpc": "learning_starts:20 num_samples:32 num_elites:8 iterations:1",
+}
+# The --algos of compare and benchmarks/learning.py when a command names none.
+DEFAULT_ALGOS = ["tdmpc2", "sac"]
 
 
 def blocks(language: str) -> list[str]:
@@ -49,12 +59,33 @@ def set_flag(tokens: list[str], flag: str, value: str) -> list[str]:
     return [*tokens, flag, value]
 
 
-def with_tdmpc2_budget(tokens: list[str]) -> list[str]:
-    """Add the budget to the command's -params (a zoo train command of tdmpc2)."""
+def with_budget(tokens: list[str], algo: str) -> list[str]:
+    """Add the algorithm's budget to the command's -params (a zoo train command)."""
     if "-params" in tokens:
         index = tokens.index("-params") + 1
-        return [*tokens[:index], *TDMPC2_BUDGET.split(), *tokens[index:]]
-    return [*tokens, "-params", *TDMPC2_BUDGET.split()]
+        return [*tokens[:index], *BUDGETS[algo].split(), *tokens[index:]]
+    return [*tokens, "-params", *BUDGETS[algo].split()]
+
+
+def compared_algos(tokens: list[str]) -> list[str]:
+    """The --algos of a compare or learning benchmark command."""
+    if "--algos" not in tokens:
+        return DEFAULT_ALGOS
+    following = tokens[tokens.index("--algos") + 1 :]
+    return [token for index, token in enumerate(following) if not any(t.startswith("-") for t in following[: index + 1])]
+
+
+def with_algo_args_budgets(tokens: list[str]) -> list[str]:
+    """Add each compared algorithm's budget to its --algo-args (created when missing)."""
+    for algo in compared_algos(tokens):
+        if algo not in BUDGETS:
+            continue
+        given = [i for i, token in enumerate(tokens[:-1]) if token == "--algo-args" and tokens[i + 1] == algo]
+        if given:
+            tokens[given[0] + 2] = shlex.join(with_budget(shlex.split(tokens[given[0] + 2]), algo))
+        else:
+            tokens += ["--algo-args", algo, f"-params {BUDGETS[algo]}"]
+    return tokens
 
 
 def cut(command: str, output: Path) -> list[str] | None:
@@ -71,18 +102,15 @@ def cut(command: str, output: Path) -> list[str] | None:
     if module == "sb3_tdmpc.train":
         for flag, value in TRAIN_CUTS.items():
             tokens = set_flag(tokens, flag, value)
-        return with_tdmpc2_budget(tokens) if "sac" not in tokens else tokens
+        algo = tokens[tokens.index("--algo") + 1] if "--algo" in tokens else "tdmpc2"
+        return with_budget(tokens, algo) if algo in BUDGETS else tokens
     if module == "sb3_tdmpc.enjoy":
         return set_flag(tokens, "-n", "20")
     if module in ("sb3_tdmpc.compare", "benchmarks/learning.py"):
         steps_flag = "-n" if module == "sb3_tdmpc.compare" else "--steps"
         for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "20", "--eval-episodes": "1"}.items():
             tokens = set_flag(tokens, flag, value)
-        if "--algo-args" in tokens and tokens[tokens.index("--algo-args") + 1] == "tdmpc2":
-            index = tokens.index("--algo-args") + 2
-            tokens[index] = shlex.join(with_tdmpc2_budget(shlex.split(tokens[index])))
-        else:
-            tokens += ["--algo-args", "tdmpc2", f"-params {TDMPC2_BUDGET}"]
+        tokens = with_algo_args_budgets(tokens)
         return set_flag(tokens, "--output", str(output / "learning.json")) if module == "benchmarks/learning.py" else tokens
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
