@@ -3,18 +3,67 @@
 
 Every zoo flag works as in ``python -m rl_zoo3.train``; the differences are the defaults ``--algo tdmpc2`` and
 ``-conf sb3_tdmpc/zoo_hyperparams/<algo>.yml`` (when the package ships one for the algorithm; pass ``-conf``
-to use another file). Runs are written where the zoo writes them: ``<log-folder>/<algo>/<env>_<run id>/``.
+to use another file), and a summary at the end: the training time, the last evaluation, the run's folder and the
+commands that watch and plot it. Runs are written where the zoo writes them: ``<log-folder>/<algo>/<env>_<run id>/``.
 
 Example::
 
     python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/walker-walk-v0 --eval-freq 10000 -tb runs
 """
 
+import argparse
+import os
+import shlex
 import sys
+import time
+from pathlib import Path
 
+import numpy as np
+from huggingface_sb3 import EnvironmentName
 from rl_zoo3.train import train
+from rl_zoo3.utils import get_latest_run_id
 
 from sb3_tdmpc.zoo import zoo_argv
+
+
+def run_summary(arguments: list[str], seconds: float) -> str | None:
+    """
+    What a finished training run did and what to do with it.
+
+    :param arguments: the completed zoo command line (with ``--algo``)
+    :param seconds: wall time of the training
+    :return: the summary lines, or None when there is no run folder to report (e.g. ``-optimize``)
+    """
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--algo")
+    parser.add_argument("--env", default="CartPole-v1")  # the zoo's default
+    parser.add_argument("-f", "--log-folder", default="logs")
+    parser.add_argument("-optimize", "--optimize-hyperparameters", action="store_true")
+    known, _ = parser.parse_known_args(arguments)
+    env_name = EnvironmentName(known.env)
+    algo_folder = Path(known.log_folder) / known.algo
+    run_id = get_latest_run_id(str(algo_folder), env_name)
+    run = algo_folder / f"{env_name}_{run_id}"
+    if known.optimize_hyperparameters or run_id == 0 or not run.is_dir():
+        return None
+    minutes, secs = divmod(round(seconds), 60)
+    lines = [f"Trained {known.algo} on {known.env} in {minutes} min {secs} s."]
+    evaluations = run / "evaluations.npz"
+    if evaluations.is_file():
+        with np.load(evaluations) as log:
+            returns = log["results"][-1]
+            lines.append(
+                f"Last evaluation (step {int(log['timesteps'][-1])}, {len(returns)} episodes): "
+                f"mean return {returns.mean():.1f} +/- {returns.std():.1f}."
+            )
+    lines.append(f"Model, evaluations and logs: {run}")
+    common = f"--algo {known.algo} --env {shlex.quote(known.env)} -f {shlex.quote(known.log_folder)}"
+    no_render = "" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else " --no-render"
+    lines.append(f"Watch it: python -m sb3_tdmpc.enjoy {common}{no_render}")
+    if evaluations.is_file():
+        compare = f"--algos {known.algo} --env {shlex.quote(known.env)} -f {shlex.quote(known.log_folder)}"
+        lines.append(f"Plot it:  python -m sb3_tdmpc.compare {compare} --seeds 1 --plot-only")
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -23,7 +72,11 @@ def main(argv: list[str] | None = None) -> None:
     """
     arguments = zoo_argv(sys.argv[1:] if argv is None else argv)
     sys.argv = [sys.argv[0], *arguments]
+    start = time.perf_counter()
     train()
+    summary = run_summary(arguments, time.perf_counter() - start)
+    if summary is not None:
+        print(summary, flush=True)
 
 
 if __name__ == "__main__":

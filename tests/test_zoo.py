@@ -211,6 +211,15 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     assert_zoo_run(run, "Pendulum-v1")
     assert (run / "replay_buffer.pkl").is_file()
     assert "Seed: 3" in result.stdout
+    # the summary at the end: time, last evaluation, where the run went, how to watch and plot it
+    summary = result.stdout[result.stdout.index(f"Trained {algo} on Pendulum-v1 in ") :].splitlines()
+    with np.load(run / "evaluations.npz") as log:
+        last = log["results"][-1]
+    assert summary[1] == f"Last evaluation (step 200, 2 episodes): mean return {last.mean():.1f} +/- {last.std():.1f}."
+    assert summary[2] == f"Model, evaluations and logs: {Path('logs', algo, 'Pendulum-v1_1')}"
+    assert summary[3].startswith(f"Watch it: python -m sb3_tdmpc.enjoy --algo {algo} --env Pendulum-v1 -f logs")
+    plot = f"python -m sb3_tdmpc.compare --algos {algo} --env Pendulum-v1 -f logs --seeds 1 --plot-only"
+    assert summary[4] == f"Plot it:  {plot}"
     assert any((tmp_path / "tb" / "Pendulum-v1").iterdir())
     with np.load(run / "evaluations.npz") as log:
         assert list(log["timesteps"]) == [100, 200] and log["results"].shape == (2, 2)
@@ -222,6 +231,7 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     result = train(*common, "-n", "100", "-i", str(run / "Pendulum-v1.zip"), "--save-replay-buffer", cwd=tmp_path)
     assert "Loading pretrained agent" in result.stdout and "Loading replay buffer" in result.stdout
     assert_zoo_run(tmp_path / "logs" / algo / "Pendulum-v1_2", "Pendulum-v1")
+    assert f"Model, evaluations and logs: {Path('logs', algo, 'Pendulum-v1_2')}" in result.stdout
 
 
 @pytest.mark.parametrize("algo", ALGO_NAMES)
