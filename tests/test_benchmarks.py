@@ -1,12 +1,25 @@
-"""The prepared GPU check runs end to end (as a CPU dry run), so it works the day a GPU is lent."""
+"""
+The benchmarks run end to end: the prepared GPU check (as a CPU dry run, so it works the day a GPU is lent) and the
+planner-vs-prior evaluation.
+"""
 
+import collections
+import importlib.util
+import json
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+import yaml
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.precision import native_bfloat16
+from tests.conftest import small_kwargs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,3 +44,31 @@ def test_device_check_dry_run_on_cpu(tmp_path):
     assert re.search(r"training eval return +step 300: -?\d+", summary)
     for name in ("speed_cpu.json", "tests.log", "train.log", "device.txt"):
         assert (tmp_path / name).is_file(), name
+
+
+def test_planner_vs_prior_evaluates_every_checkpoint_both_ways(tmp_path):
+    spec = importlib.util.spec_from_file_location("planner_vs_prior", ROOT / "benchmarks" / "planner_vs_prior.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+
+    # a zoo-like run folder: a checkpoint, the final model and the saved arguments
+    run = tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_1"
+    (run / "Pendulum-v1").mkdir(parents=True)
+    (run / "Pendulum-v1" / "args.yml").write_text(yaml.dump(collections.OrderedDict(env="Pendulum-v1")))
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs())
+    model.learn(60)
+    model.save(run / "rl_model_60_steps.zip")
+    model.learn(20, reset_num_timesteps=False)
+    model.save(run / "Pendulum-v1.zip")
+
+    output = tmp_path / "result.json"
+    benchmark.main([str(run), "--episodes", "1", "--seed", "3", "--output", str(output)])
+    result = json.loads(output.read_text())
+    rows = result["runs"]["logs/tdmpc2/Pendulum-v1_1"]  # named from the log folder on, no absolute path
+    assert [row["step"] for row in rows] == [60, 80]
+    # the same numbers as evaluate_policy on the final model, planning and with the prior alone
+    for mpc, label in ((True, "planner"), (False, "prior")):
+        final = TDMPC2.load(run / "Pendulum-v1.zip", mpc=mpc)
+        env = make_vec_env("Pendulum-v1", seed=3)
+        returns, _ = evaluate_policy(final, env, n_eval_episodes=1, deterministic=True, return_episode_rewards=True)
+        assert rows[-1][f"{label}_mean"] == pytest.approx(returns[0], rel=1e-5)
