@@ -113,6 +113,9 @@ def cut(command: str, output: Path) -> list[str] | None:
             tokens = set_flag(tokens, flag, value)
         tokens = with_algo_args_budgets(tokens)
         return set_flag(tokens, "--output", str(output / "learning.json")) if module == "benchmarks/learning.py" else tokens
+    if module == "benchmarks/planner_vs_prior.py":  # on a run of a README command before it
+        tokens = set_flag(tokens, "--episodes", "1")
+        return set_flag(tokens, "--output", str(output / "planner_vs_prior.json"))
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
             tokens = set_flag(tokens, flag, value)
