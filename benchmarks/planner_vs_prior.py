@@ -2,8 +2,9 @@
 Planner vs prior: the same trained TD-MPC2 / TD-MPC models evaluated twice, planning (``mpc=True``) and acting with
 the policy prior alone (``mpc=False``), on the env the zoo trained them on (its wrappers and ``VecNormalize``
 statistics, through rl-zoo's ``create_test_env``). Every checkpoint of a run is evaluated: the zoo's
-``rl_model_<steps>_steps.zip`` (``--save-freq``) and the final ``<env>.zip``. Prints a table (mean deterministic
-return per step, over runs) and writes JSON (default ``benchmarks/results/planner_vs_prior_<env>.json``).
+``rl_model_<steps>_steps.zip`` (``--save-freq``) and the final ``<env>.zip``. Prints a table (the mean deterministic
+return of each model, and per step the mean over runs) and writes JSON (default
+``benchmarks/results/planner_vs_prior_<env>.json``).
 
     python benchmarks/planner_vs_prior.py logs/tdmpc2/Pendulum-v1_1 logs/tdmpc2/Pendulum-v1_2 --episodes 5
 """
@@ -69,17 +70,18 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     register_zoo()
     results = {str(run): evaluate_run(run, args.episodes, args.seed) for run in args.runs}
+    print(f"{'run':<48} {'step':>6} {'planner':>16} {'prior':>16}")
     by_step: dict[int, list[dict[str, float]]] = {}
-    for rows in results.values():
+    for run, rows in results.items():
         for row in rows:
             by_step.setdefault(row["step"], []).append(row)
-    print(f"{'step':>6} {'runs':>4} {'planner':>16} {'prior':>16}")
+            cells = [f"{row[f'{label}_mean']:>8.1f} ± {row[f'{label}_std']:<5.1f}" for label in ("planner", "prior")]
+            print(f"{run:<48} {row['step']:>6} {cells[0]} {cells[1]}")
     for step in sorted(by_step):
         rows = by_step[step]
-        planner = np.array([r["planner_mean"] for r in rows])
-        prior = np.array([r["prior_mean"] for r in rows])
-        cells = [f"{values.mean():>8.1f} ± {values.std():<5.1f}" for values in (planner, prior)]
-        print(f"{step:>6} {len(rows):>4} {cells[0]} {cells[1]}")
+        means = [np.array([r[f"{label}_mean"] for r in rows]) for label in ("planner", "prior")]
+        cells = [f"{values.mean():>8.1f} ± {values.std():<5.1f}" for values in means]
+        print(f"{f'mean over {len(rows)} runs':<48} {step:>6} {cells[0]} {cells[1]}")
     env_name = args.runs[0].name.rsplit("_", 1)[0]
     output = args.output or Path(__file__).parent / "results" / f"planner_vs_prior_{env_name}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
