@@ -109,6 +109,8 @@ def main() -> None:
     wall_time_s = time.time() - start
     compare_folder = f"{args.log_folder}/compare"
     report_dir = Path(compare_folder) / f"{env_name}_{get_latest_run_id(compare_folder, env_name) + 1}"
+    # the report names the runs of every group from the common log folder (the precisions' runs are in subfolders)
+    compare_args.log_folder = args.log_folder
     png_path, table_path = compare.write_report(compare_args, runs, env_name, report_dir)
 
     curves = {label: compare.load_curves(label, run_dirs, "reward") for label, run_dirs in runs.items()}
