@@ -54,7 +54,8 @@ def run_summary(arguments: list[str], seconds: float) -> str | None:
             returns = log["results"][-1]
             lines.append(
                 f"Last evaluation (step {int(log['timesteps'][-1])}, {len(returns)} episodes): "
-                f"mean return {returns.mean():.1f} +/- {returns.std():.1f}."
+                f"mean return {returns.mean():.1f} +/- {returns.std():.1f}"
+                + (f", success rate {log['successes'][-1].mean():.2f}." if log.get("successes", np.empty(0)).size else ".")
             )
     lines.append(f"Model, evaluations and logs: {run}")
     common = f"--algo {known.algo} --env {shlex.quote(known.env)} -f {shlex.quote(known.log_folder)}"

@@ -29,10 +29,12 @@ from typing import Any
 
 import gymnasium as gym
 import optuna
+import rl_zoo3.exp_manager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from sb3_tdmpc import common
 from sb3_tdmpc.envs import register_envs
 
 HYPERPARAMS_DIR = Path(__file__).parent / "zoo_hyperparams"
@@ -100,10 +102,14 @@ def package_algorithms() -> dict[str, type[BaseAlgorithm]]:
 
 def register_zoo() -> None:
     """
-    Register our env ids, and our algorithms (with their Optuna samplers) in ``rl_zoo3.utils.ALGOS``.
+    Register our env ids, our algorithms (with their Optuna samplers) in ``rl_zoo3.utils.ALGOS``, and our replay
+    buffer classes where the zoo resolves a yml's ``replay_buffer_class`` name.
     Idempotent; must run before the zoo builds its argument parser (``--algo`` choices).
     """
     register_envs()
+    # The zoo evaluates a yml's `replay_buffer_class: HerSequenceReplayBuffer` in its exp_manager's namespace.
+    for name in common.__all__:
+        setattr(rl_zoo3.exp_manager, name, getattr(common, name))
     for name, algorithm in package_algorithms().items():
         ALGOS[name] = algorithm
         if name in SAMPLERS:

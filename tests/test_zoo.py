@@ -234,6 +234,28 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     assert f"Model, evaluations and logs: {Path('logs', algo, 'Pendulum-v1_2')}" in result.stdout
 
 
+HAS_ROBOTICS = importlib.util.find_spec("gymnasium_robotics") is not None
+
+
+@pytest.mark.skipif(not HAS_ROBOTICS, reason="needs gymnasium-robotics (sb3-tdmpc[envs])")
+def test_fetch_reach_trains_with_hindsight_relabeling(tmp_path: Path):
+    common = ["--algo", "tdmpc2", "--env", "FetchReach-v4", "-f", "logs", "--eval-freq", "100", "--eval-episodes", "1"]
+    result = train(*common, *TDMPC2_TINY, "-n", "100", "--save-replay-buffer", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc2" / "FetchReach-v4_1"
+    assert_zoo_run(run, "FetchReach-v4")
+    config = dict(yaml.load((run / "FetchReach-v4" / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
+    assert config["replay_buffer_class"] == "HerSequenceReplayBuffer"
+    with open(run / "replay_buffer.pkl", "rb") as file:
+        buffer = pickle.load(file)
+    assert isinstance(buffer, sb3_tdmpc.HerSequenceReplayBuffer) and buffer.n_sampled_goal == 4 and buffer.env is None
+    with np.load(run / "evaluations.npz") as log:
+        success = log["successes"][-1].mean()
+    assert f"success rate {success:.2f}." in result.stdout
+    result = train(*common, "-n", "100", "-i", str(run / "FetchReach-v4.zip"), cwd=tmp_path)
+    assert "Loading replay buffer" in result.stdout
+    assert_zoo_run(tmp_path / "logs" / "tdmpc2" / "FetchReach-v4_2", "FetchReach-v4")
+
+
 @pytest.mark.parametrize("algo", ALGO_NAMES)
 def test_enjoy(tmp_path: Path, algo: str):
     train("--algo", algo, "--env", "Pendulum-v1", "-f", "logs", "-n", "100", "--eval-freq", "-1", *TINY[algo], cwd=tmp_path)

@@ -20,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Progr
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_tdmpc.common.buffers import (
     DictSequenceReplayBuffer,
@@ -27,6 +28,7 @@ from sb3_tdmpc.common.buffers import (
     available_memory_bytes,
     sequence_buffer_nbytes,
 )
+from sb3_tdmpc.common.her import HerSequenceReplayBuffer
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.policies import PlanningPolicy, check_observation_space
 from sb3_tdmpc.common.precision import resolve_precision
@@ -242,6 +244,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         if self.replay_buffer_class is None:
             plain, for_dict = self.default_replay_buffer_classes
             self.replay_buffer_class = for_dict if isinstance(self.observation_space, spaces.Dict) else plain
+        self._check_replay_buffer_class()
         if self.replay_buffer is None:
             self._check_replay_buffer_memory()
         if self.replay_buffer_kwargs.get("horizon", self.horizon) != self.horizon:
@@ -249,6 +252,18 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
                 f"replay_buffer_kwargs['horizon']={self.replay_buffer_kwargs['horizon']} differs from horizon={self.horizon}."
             )
         self.replay_buffer_kwargs["horizon"] = self.horizon
+        if self.replay_buffer is None and issubclass(self.replay_buffer_class, HerSequenceReplayBuffer):
+            # As SB3 does for its HerReplayBuffer: the env goes to the buffer, not into the saved replay_buffer_kwargs.
+            self.replay_buffer = self.replay_buffer_class(
+                self.buffer_size,
+                self.observation_space,
+                self.action_space,
+                env=self.env,
+                device=self.device,
+                n_envs=self.n_envs,
+                optimize_memory_usage=self.optimize_memory_usage,
+                **self.replay_buffer_kwargs,
+            )
         derived = self._derived_policy_kwargs()
         for name, value in derived.items():
             if self.policy_kwargs.get(name, value) != value:
@@ -261,6 +276,25 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         finally:
             self.policy_kwargs = user_policy_kwargs
         self.policy.planner_config = planner_config
+
+    def _check_replay_buffer_class(self) -> None:
+        """The replay buffer must sample windows (a sequence buffer); SB3's transition buffers cannot train the model."""
+        buffer_class = self.replay_buffer_class
+        name = getattr(buffer_class, "__name__", repr(buffer_class))
+        if isinstance(buffer_class, type) and issubclass(buffer_class, (SequenceReplayBuffer, DictSequenceReplayBuffer)):
+            if "env" in self.replay_buffer_kwargs:
+                raise ValueError(f"replay_buffer_kwargs must not hold 'env': {name} gets the model's env.")
+            return
+        if isinstance(buffer_class, type) and issubclass(buffer_class, HerReplayBuffer):
+            raise ValueError(
+                f"replay_buffer_class={name} relabels single transitions; {type(self).__name__} trains on windows of "
+                "horizon transitions: use replay_buffer_class=HerSequenceReplayBuffer (from sb3_tdmpc), which takes "
+                "the same n_sampled_goal and goal_selection_strategy."
+            )
+        raise ValueError(
+            f"replay_buffer_class={name} is not a sequence replay buffer: use SequenceReplayBuffer, "
+            "DictSequenceReplayBuffer, their prioritized variants or HerSequenceReplayBuffer (sb3_tdmpc.common)."
+        )
 
     def _check_replay_buffer_memory(self) -> None:
         """Log the replay buffer's memory at verbose >= 1; refuse one that cannot fit before it is allocated."""
@@ -305,6 +339,8 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             )
         # Planning settings may have been changed on the model since it was built.
         self.policy.planner_config = self.planner_config()
+        if isinstance(self.replay_buffer, HerSequenceReplayBuffer) and self.env is not None:
+            self.replay_buffer.set_env(self.env)  # relabeled rewards come from the env being trained on
         if (reset_num_timesteps or self._last_obs is None) and self.replay_buffer is not None:
             # The env is about to be reset: the episode stored last must not run into the next one.
             self.replay_buffer.truncate_last_episodes()

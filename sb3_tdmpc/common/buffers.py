@@ -446,23 +446,39 @@ class _SequenceWindowMixin:
         rows = (start_rows[None, :] + np.arange(self.horizon)[:, None]) % self.buffer_size
         return rows, np.asarray(env_indices)
 
+    def _stored_rewards_and_terminations(self, rows: np.ndarray, env_indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :param rows: Row indices of the windows, shape ``(H, B)``
+        :param env_indices: Env column of each window, shape ``(B,)``
+        :return: ``(rewards, terminations)`` as stored (not normalized), each of shape ``(H, B)``
+        """
+        columns = env_indices[None, :]
+        # Only dones that are not due to timeouts are terminations (timeouts stay 0 without handle_timeout_termination)
+        terminations = self.dones[rows, columns] * (1 - self.timeouts[rows, columns])
+        return self.rewards[rows, columns], terminations
+
     def _gather_transitions(
-        self, rows: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None
+        self,
+        rows: np.ndarray,
+        env_indices: np.ndarray,
+        env: VecNormalize | None,
+        rewards_and_terminations: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         :param rows: Row indices of the windows, shape ``(H, B)``
         :param env_indices: Env column of each window, shape ``(B,)``
         :param env: associated VecNormalize to normalize the rewards
+        :param rewards_and_terminations: raw ``(rewards, terminations)`` of shape ``(H, B)`` to use instead of the
+            stored ones (e.g. recomputed for relabeled goals); None reads them from the storage
         :return: ``(actions, rewards, terminations, planner_means, planner_stds)``, time-major tensors
         """
         columns = env_indices[None, :]
-        rewards = self._normalize_reward(self.rewards[rows, columns], env)[..., None]
-        # Only dones that are not due to timeouts are terminations (timeouts stay 0 without handle_timeout_termination)
-        terminations = (self.dones[rows, columns] * (1 - self.timeouts[rows, columns]))[..., None]
+        raw_rewards, terminations = rewards_and_terminations or self._stored_rewards_and_terminations(rows, env_indices)
+        rewards = self._normalize_reward(raw_rewards, env)[..., None]
         return (
             self.to_torch(self.actions[rows, columns]),
-            self.to_torch(rewards),
-            self.to_torch(terminations.astype(np.float32)),
+            self.to_torch(rewards.astype(np.float32)),
+            self.to_torch(terminations[..., None].astype(np.float32)),
             self.to_torch(self.planner_means[rows, columns]),
             self.to_torch(self.planner_stds[rows, columns]),
         )
@@ -623,9 +639,24 @@ class DictSequenceReplayBuffer(_SequenceWindowMixin, DictReplayBuffer):
             key: _gather_observation_sequence(self.observations[key], self.next_observations[key], rows, env_indices)
             for key in self.observations
         }
+        rewards_and_terminations = self._relabel_windows(observations, rows, env_indices)
         normalized = self._normalize_obs(observations, env)
         assert isinstance(normalized, dict)
         return DictSequenceReplayBufferSamples(
             {key: self.to_torch(value) for key, value in normalized.items()},
-            *self._gather_transitions(rows, env_indices, env),
+            *self._gather_transitions(rows, env_indices, env, rewards_and_terminations),
         )
+
+    def _relabel_windows(
+        self, observations: dict[str, np.ndarray], rows: np.ndarray, env_indices: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """
+        Hook for relabeling sampled windows before normalization (hindsight goals, see
+        :class:`~sb3_tdmpc.common.her.HerSequenceReplayBuffer`); here windows are returned as stored.
+
+        :param observations: raw window observations ``(H + 1, B, ...)`` per key, changed in place by a relabeling
+        :param rows: ``(H, B)`` rows of the windows
+        :param env_indices: ``(B,)`` env columns of the windows
+        :return: raw ``(rewards, terminations)`` of shape ``(H, B)`` replacing the stored ones, or None
+        """
+        return None

@@ -23,6 +23,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.her import HerSequenceReplayBuffer
 
 SEQUENCE_BUFFER_CLASSES = (SequenceReplayBuffer, DictSequenceReplayBuffer)
 
@@ -240,6 +241,8 @@ class ReplayIOMixin:
         # What SB3's load_replay_buffer does for such a buffer (its other steps are for pre-2.1 and HER buffers);
         # calling it would unpickle the file a second time.
         buffer.device = self.device
+        if isinstance(buffer, HerSequenceReplayBuffer) and self.env is not None:
+            buffer.set_env(self.env)  # the env is not pickled with the buffer
         self.replay_buffer = buffer
         if truncate_last_traj:
             # learn() then resets the env and truncates the stored episodes (see the algorithm's _setup_learn).

@@ -124,14 +124,20 @@ mw/assembly-v3:
 
 # === Gymnasium-Robotics (imported on demand; Dict observations) ===
 
+# Hindsight relabeling of whole windows, SB3's HER settings as sac.yml uses them for the same ids
+# (-params "replay_buffer_kwargs:dict(n_sampled_goal=0)" trains without relabeling).
 FetchReach-v4:
   n_timesteps: 20000
   policy: 'MultiInputPolicy'
   episodic: False
+  replay_buffer_class: HerSequenceReplayBuffer
+  replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
   monitor_kwargs: "dict(info_keywords=('is_success',))"
 
 FetchPush-v4:
   n_timesteps: !!float 1e6
   policy: 'MultiInputPolicy'
   episodic: False
+  replay_buffer_class: HerSequenceReplayBuffer
+  replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
   monitor_kwargs: "dict(info_keywords=('is_success',))"

@@ -1,0 +1,13 @@
+"""Machinery shared by TDMPC2 and TDMPC: sequence replay buffers, world-model layers, the planner, the base class."""
+
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.her import HerSequenceReplayBuffer
+from sb3_tdmpc.common.prioritized import DictPrioritizedSequenceReplayBuffer, PrioritizedSequenceReplayBuffer
+
+__all__ = [
+    "DictPrioritizedSequenceReplayBuffer",
+    "DictSequenceReplayBuffer",
+    "HerSequenceReplayBuffer",
+    "PrioritizedSequenceReplayBuffer",
+    "SequenceReplayBuffer",
+]
