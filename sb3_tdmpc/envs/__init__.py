@@ -16,6 +16,7 @@ import re
 
 from gymnasium.envs.registration import register, registry
 
+from sb3_tdmpc.envs.multitask import MultitaskVecEnv, make_multitask_vec_env
 from sb3_tdmpc.envs.wrappers import ActionRepeat, MetaWorldAdapter
 
 # Paper task name -> (dm_control domain, task): the paper's DMControl tasks that ship with dm_control.
@@ -178,7 +179,9 @@ __all__ = [
     "METAWORLD_TASKS",
     "ActionRepeat",
     "MetaWorldAdapter",
+    "MultitaskVecEnv",
     "dmc_id",
+    "make_multitask_vec_env",
     "metaworld_id",
     "paper_task_name",
     "register_envs",

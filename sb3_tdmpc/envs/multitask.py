@@ -1,0 +1,216 @@
+"""
+Several tasks in one SB3 ``VecEnv``, as TD-MPC2's multitask setting needs them: every env column runs one task, the
+observations are zero-padded to the largest observation dimension and the actions to the largest action dimension.
+
+Every column observes ``{"observation": <padded Box>, "task": <task index, Discrete(n_tasks)>}``, so the task travels
+with the observation through ``Monitor``, ``VecNormalize`` (give it ``norm_obs_keys=["observation"]``: it only
+normalizes Box keys), the replay buffer, ``predict`` and ``evaluate_policy``. Actions are in ``[-1, 1]``; the first
+``action_dim`` entries of a task are rescaled to its own Box bounds and the padded entries are ignored.
+``info["task"]`` names the column's task.
+"""
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+OBSERVATION_KEY = "observation"
+TASK_KEY = "task"
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """
+    One task of a multitask env.
+
+    :param name: the env id it is built from
+    :param obs_dim: its own observation dimension (before padding)
+    :param action_dim: its own action dimension (before padding)
+    :param episode_length: its time limit in agent steps (``spec.max_episode_steps``), None when it has none
+    """
+
+    name: str
+    obs_dim: int
+    action_dim: int
+    episode_length: int | None
+
+
+class PaddedTaskEnv(gym.Wrapper):
+    """
+    One task of a multitask env: its observation zero-padded to ``obs_dim`` and tagged with the task index, its
+    action taken from the first entries of a ``[-1, 1]^action_dim`` action (rescaled to the task's bounds).
+
+    :param env: the task's env (1-D Box observations, bounded Box actions)
+    :param task_index: index of the task in its multitask env
+    :param n_tasks: number of tasks
+    :param obs_dim: padded observation dimension (at least the task's)
+    :param action_dim: padded action dimension (at least the task's)
+    :param task_name: the task's name in ``info["task"]`` (default: its env id)
+    """
+
+    def __init__(
+        self, env: gym.Env, task_index: int, n_tasks: int, obs_dim: int, action_dim: int, task_name: str | None = None
+    ):
+        super().__init__(env)
+        self.task_index = task_index
+        self.task_name = task_name or str(env.spec.id if env.spec is not None else task_index)
+        check_task_spaces(env, self.task_name)
+        if env.observation_space.shape[0] > obs_dim or env.action_space.shape[0] > action_dim:
+            raise ValueError(
+                f"task {self.task_name}: its observation ({env.observation_space.shape[0]}) or action "
+                f"({env.action_space.shape[0]}) dimension exceeds the padded one ({obs_dim}, {action_dim})."
+            )
+        self.task_obs_dim = int(env.observation_space.shape[0])
+        self.task_action_dim = int(env.action_space.shape[0])
+        self._low, self._high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+        self.observation_space = spaces.Dict(
+            {
+                OBSERVATION_KEY: spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32),
+                TASK_KEY: spaces.Discrete(n_tasks),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
+
+    def _padded(self, observation: np.ndarray) -> dict[str, Any]:
+        padded = np.zeros(self.observation_space[OBSERVATION_KEY].shape, dtype=np.float32)
+        padded[: self.task_obs_dim] = observation
+        return {OBSERVATION_KEY: padded, TASK_KEY: self.task_index}
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        observation, info = self.env.reset(**kwargs)
+        return self._padded(observation), {**info, "task": self.task_name}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        own = np.clip(np.asarray(action, dtype=np.float64)[: self.task_action_dim], -1.0, 1.0)
+        scaled = self._low + (own + 1.0) * 0.5 * (self._high - self._low)
+        observation, reward, terminated, truncated, info = self.env.step(scaled.astype(self.env.action_space.dtype))
+        return self._padded(observation), reward, terminated, truncated, {**info, "task": self.task_name}
+
+
+def check_task_spaces(env: gym.Env, name: str) -> None:
+    """A task of a multitask env needs a 1-D Box observation and a bounded 1-D Box action space."""
+    obs_space, action_space = env.observation_space, env.action_space
+    if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
+        raise ValueError(
+            f"multitask task {name}: observations must be a 1-D Box, got {obs_space}; wrap it in "
+            "gymnasium.wrappers.FlattenObservation (e.g. wrapper_class=...) or use the dmc/ and mw/ ids, which are flat."
+        )
+    if not (isinstance(action_space, spaces.Box) and len(action_space.shape) == 1):
+        raise ValueError(f"multitask task {name}: actions must be a 1-D Box, got {action_space}.")
+    if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
+        raise ValueError(f"multitask task {name}: the action bounds must be finite to rescale [-1, 1] to them.")
+
+
+class MultitaskVecEnv(VecEnvWrapper):
+    """
+    A VecEnv of several tasks, one per env column (see the module docstring); it steps the VecEnv it wraps
+    unchanged and adds what a multitask learner needs to know about the tasks.
+
+    :param venv: VecEnv of :class:`PaddedTaskEnv` columns
+    :param tasks: the tasks, in task-index order
+    :param column_tasks: task index of every env column, shape ``(num_envs,)``
+    """
+
+    def __init__(self, venv: VecEnv, tasks: Sequence[TaskSpec], column_tasks: np.ndarray):
+        super().__init__(venv)
+        self.tasks = list(tasks)
+        self.column_tasks = np.asarray(column_tasks, dtype=np.int64)
+
+    @property
+    def task_names(self) -> list[str]:
+        return [task.name for task in self.tasks]
+
+    def action_masks(self) -> np.ndarray:
+        """:return: ``(n_tasks, action_dim)``, 1.0 on each task's own action entries, 0.0 on its padding"""
+        masks = np.zeros((len(self.tasks), self.action_space.shape[0]), dtype=np.float32)
+        for index, task in enumerate(self.tasks):
+            masks[index, : task.action_dim] = 1.0
+        return masks
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self.venv.step_wait()
+
+
+def make_multitask_vec_env(
+    env_ids: Sequence[str],
+    n_envs_per_task: int = 1,
+    seed: int | None = None,
+    env_kwargs: dict[str, dict[str, Any]] | None = None,
+    monitor_dir: str | None = None,
+    monitor_kwargs: dict[str, Any] | None = None,
+    wrapper_class: Callable[[gym.Env], gym.Env] | None = None,
+    vec_env_cls: type[DummyVecEnv] | type[SubprocVecEnv] | None = None,
+    vec_env_kwargs: dict[str, Any] | None = None,
+) -> MultitaskVecEnv:
+    """
+    Build one VecEnv over several tasks, ``n_envs_per_task`` columns each (task ``i`` in columns
+    ``i * n_envs_per_task .. (i + 1) * n_envs_per_task - 1``), as SB3's ``make_vec_env`` builds one over a single
+    task: every column is ``gym.make(env_id, **env_kwargs[env_id])``, wrapped in ``Monitor`` (the task's own return
+    and length), then ``wrapper_class``, then padded (:class:`PaddedTaskEnv`).
+
+    :param env_ids: the tasks, at least 2 distinct gymnasium ids
+    :param n_envs_per_task: env columns per task
+    :param seed: seed of the first column (column ``k`` gets ``seed + k``), as in ``make_vec_env``
+    :param env_kwargs: keyword arguments of ``gym.make`` per env id
+    :param monitor_dir: folder of the Monitor files (``<column>.monitor.csv``), None for none
+    :param monitor_kwargs: keyword arguments of ``Monitor`` (e.g. ``info_keywords=("is_success",)``)
+    :param wrapper_class: applied to each task's env after Monitor, before padding
+    :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
+    :param vec_env_kwargs: keyword arguments of ``vec_env_cls``
+    :return: the multitask VecEnv
+    """
+    env_ids = list(env_ids)
+    if len(env_ids) < 2 or len(set(env_ids)) != len(env_ids):
+        raise ValueError(f"make_multitask_vec_env needs at least 2 distinct env ids, got {env_ids}.")
+    if isinstance(n_envs_per_task, bool) or not isinstance(n_envs_per_task, int) or n_envs_per_task < 1:
+        raise ValueError(f"n_envs_per_task must be an integer >= 1, got {n_envs_per_task!r}.")
+    env_kwargs = env_kwargs or {}
+    unknown = set(env_kwargs) - set(env_ids)
+    if unknown:
+        raise ValueError(f"env_kwargs has entries for {sorted(unknown)}, which are not among the tasks {env_ids}.")
+
+    def build(env_id: str) -> gym.Env:
+        env = gym.make(env_id, **env_kwargs.get(env_id, {}))
+        return wrapper_class(env) if wrapper_class is not None else env
+
+    tasks = []
+    for env_id in env_ids:
+        probe = build(env_id)  # the task's own spaces and time limit, before any column is built
+        check_task_spaces(probe, env_id)
+        length = probe.spec.max_episode_steps if probe.spec is not None else None
+        tasks.append(TaskSpec(env_id, int(probe.observation_space.shape[0]), int(probe.action_space.shape[0]), length))
+        probe.close()
+    obs_dim = max(task.obs_dim for task in tasks)
+    action_dim = max(task.action_dim for task in tasks)
+    column_tasks = np.repeat(np.arange(len(tasks)), n_envs_per_task)
+
+    def make_column(column: int, task_index: int) -> Callable[[], gym.Env]:
+        def thunk() -> gym.Env:
+            env = gym.make(env_ids[task_index], **env_kwargs.get(env_ids[task_index], {}))
+            path = None if monitor_dir is None else f"{monitor_dir}/{column}"
+            env = Monitor(env, filename=path, **(monitor_kwargs or {}))
+            if wrapper_class is not None:
+                env = wrapper_class(env)
+            padded = PaddedTaskEnv(env, task_index, len(tasks), obs_dim, action_dim, task_name=env_ids[task_index])
+            if seed is not None:
+                padded.action_space.seed(seed + column)
+            return padded
+
+        return thunk
+
+    if monitor_dir is not None:
+        os.makedirs(monitor_dir, exist_ok=True)
+    vec_env_cls = vec_env_cls or DummyVecEnv
+    venv = vec_env_cls([make_column(column, int(task)) for column, task in enumerate(column_tasks)], **(vec_env_kwargs or {}))
+    venv.seed(seed)
+    return MultitaskVecEnv(venv, tasks, column_tasks)
