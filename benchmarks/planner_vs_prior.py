@@ -31,11 +31,13 @@ def checkpoints(run: Path, env_name: EnvironmentName) -> list[Path]:
     return [*saved, final] if final.is_file() else saved
 
 
-def evaluate_run(run: Path, episodes: int, seed: int) -> list[dict[str, float]]:
+def evaluate_run(run: Path, episodes: int, seed: int, steps: set[int] | None = None) -> list[dict[str, float]]:
     """
     :param run: a zoo run folder ``<log-folder>/<algo>/<env>_<id>``
     :param episodes: evaluation episodes per model and way of acting
     :param seed: seed of the evaluation env
+    :param steps: evaluate only the models saved at these env steps (None: all); a final model saved at the step of
+        the last checkpoint is the same model and is evaluated once
     :return: per saved model: its env step, the planner's and the prior's mean and std return
     """
     algo, folder_env = run.parent.name, run.name.rsplit("_", 1)[0]
@@ -50,7 +52,11 @@ def evaluate_run(run: Path, episodes: int, seed: int) -> list[dict[str, float]]:
             env_name.gym_id, n_envs=1, stats_path=stats_path, seed=seed, should_render=False, hyperparams=hyperparams
         )
         model = ALGOS[algo].load(path, env=env)
-        row: dict[str, float] = {"step": int(model.num_timesteps)}
+        step = int(model.num_timesteps)
+        if step in {row["step"] for row in rows} or (steps is not None and step not in steps):
+            env.close()
+            continue
+        row: dict[str, float] = {"step": step}
         for label, mpc in (("planner", True), ("prior", False)):
             model.mpc = mpc
             env.seed(seed)
@@ -66,10 +72,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="zoo run folders of one env")
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, nargs="+", help="only the models saved at these env steps (default: all)")
     parser.add_argument("--output", type=Path)
     args = parser.parse_args(argv)
     register_zoo()
-    results = {str(run): evaluate_run(run, args.episodes, args.seed) for run in args.runs}
+    steps = set(args.steps) if args.steps else None
+    results = {str(run): evaluate_run(run, args.episodes, args.seed, steps) for run in args.runs}
     print(f"{'run':<48} {'step':>6} {'planner':>16} {'prior':>16}")
     by_step: dict[int, list[dict[str, float]]] = {}
     for run, rows in results.items():

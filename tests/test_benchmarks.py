@@ -59,13 +59,18 @@ def test_planner_vs_prior_evaluates_every_checkpoint_both_ways(tmp_path):
     model.learn(60)
     model.save(run / "rl_model_60_steps.zip")
     model.learn(20, reset_num_timesteps=False)
-    model.save(run / "Pendulum-v1.zip")
+    model.save(run / "rl_model_80_steps.zip")
+    model.save(run / "Pendulum-v1.zip")  # the final model, the same as the last checkpoint: evaluated once
 
     output = tmp_path / "result.json"
     benchmark.main([str(run), "--episodes", "1", "--seed", "3", "--output", str(output)])
     result = json.loads(output.read_text())
     rows = result["runs"]["logs/tdmpc2/Pendulum-v1_1"]  # named from the log folder on, no absolute path
     assert [row["step"] for row in rows] == [60, 80]
+    benchmark.main([str(run), "--episodes", "1", "--steps", "80", "--output", str(tmp_path / "only.json")])
+    assert [row["step"] for row in json.loads((tmp_path / "only.json").read_text())["runs"]["logs/tdmpc2/Pendulum-v1_1"]] == [
+        80
+    ]
     # the same numbers as evaluate_policy on the final model, planning and with the prior alone
     for mpc, label in ((True, "planner"), (False, "prior")):
         final = TDMPC2.load(run / "Pendulum-v1.zip", mpc=mpc)
