@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 from huggingface_sb3 import EnvironmentName
-from rl_zoo3.utils import ALGOS, create_test_env, get_saved_hyperparams
+from rl_zoo3.utils import ALGOS, get_saved_hyperparams
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_tdmpc.compare import portable_path
-from sb3_tdmpc.zoo import import_env_package_for, register_zoo
+from sb3_tdmpc.zoo import create_test_env, import_env_package_for, register_zoo
 
 
 def checkpoints(run: Path, env_name: EnvironmentName) -> list[Path]:

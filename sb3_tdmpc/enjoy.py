@@ -23,6 +23,7 @@ from rl_zoo3.enjoy import enjoy
 from rl_zoo3.utils import ALGOS, StoreDict
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from sb3_tdmpc.envs import MULTITASK_GROUPS
 from sb3_tdmpc.zoo import zoo_argv
 
 
@@ -65,8 +66,24 @@ def main(argv: list[str] | None = None) -> None:
         algo = algo_parser.parse_known_args(arguments)[0].algo
         print(f"Loading the {algo} model with {load_overrides}")
         ALGOS[algo] = with_load_overrides(ALGOS[algo], load_overrides)
-    sys.argv = [sys.argv[0], *arguments]
+    sys.argv = [sys.argv[0], *with_multitask_columns(arguments)]
     enjoy()
+
+
+def with_multitask_columns(arguments: list[str]) -> list[str]:
+    """
+    :param arguments: an enjoy command line
+    :return: the same, with ``--n-envs <number of tasks>`` for an ``mt/`` task group given no ``--n-envs`` (a group
+        runs at least one column per task; the zoo's enjoy treats a single env differently)
+    """
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--env")
+    parser.add_argument("--n-envs", type=int)
+    known = parser.parse_known_args(arguments)[0]
+    tasks = MULTITASK_GROUPS.get(known.env or "")
+    if tasks is None or known.n_envs is not None:
+        return arguments
+    return [*arguments, "--n-envs", str(len(tasks))]
 
 
 if __name__ == "__main__":

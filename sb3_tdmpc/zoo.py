@@ -24,18 +24,25 @@ database server). Train with the best trial, or any trial, of a finished study::
 """
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import optuna
+import rl_zoo3.enjoy
 import rl_zoo3.exp_manager
+import rl_zoo3.record_video
+import rl_zoo3.utils
+from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_tdmpc import common
-from sb3_tdmpc.envs import register_envs
+from sb3_tdmpc.common.callbacks import MultitaskEvalCallback
+from sb3_tdmpc.envs import MULTITASK_GROUPS, make_multitask_vec_env, register_envs
 
 HYPERPARAMS_DIR = Path(__file__).parent / "zoo_hyperparams"
 DEFAULT_ALGO = "tdmpc2"
@@ -100,16 +107,106 @@ def package_algorithms() -> dict[str, type[BaseAlgorithm]]:
     return algorithms
 
 
+_zoo_create_envs = ExperimentManager.create_envs
+_zoo_preprocess_hyperparams = ExperimentManager._preprocess_hyperparams
+
+
+def preprocess_hyperparams(self: ExperimentManager, hyperparams: dict[str, Any]) -> Any:
+    """
+    The zoo's ``_preprocess_hyperparams``; for an ``mt/`` task group, ``n_envs`` (per task in the yml and on the command
+    line) becomes the number of env columns, so that the zoo's step counting (``--eval-freq``, ``--save-freq``) holds.
+    """
+    tasks = MULTITASK_GROUPS.get(self.env_name.gym_id)
+    if tasks is not None:
+        hyperparams = {**hyperparams, "n_envs": hyperparams.get("n_envs", 1) * len(tasks)}
+    return _zoo_preprocess_hyperparams(self, hyperparams)
+
+
+def create_envs(self: ExperimentManager, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
+    """
+    ``ExperimentManager.create_envs`` that builds the ``mt/`` task groups as one multitask VecEnv (``n_envs`` columns in
+    all, at least one per task; the zoo's Monitor folder, seed, wrappers and normalization); every other id goes to the
+    zoo's own.
+    """
+    group = self.env_name.gym_id
+    if group not in MULTITASK_GROUPS:
+        return _zoo_create_envs(self, n_envs, eval_env, no_log)
+    tasks = MULTITASK_GROUPS[group]
+    env_kwargs = self.eval_env_kwargs if eval_env else self.env_kwargs
+    env = make_multitask_vec_env(
+        tasks,
+        n_envs_per_task=max(n_envs // len(tasks), 1),
+        seed=self.seed,
+        env_kwargs={task: env_kwargs for task in tasks} if env_kwargs else None,
+        monitor_dir=None if eval_env or no_log else self.save_path,
+        monitor_kwargs=self.monitor_kwargs,
+        wrapper_class=self.env_wrapper,
+        vec_env_cls=self.vec_env_class,
+        vec_env_kwargs=self.vec_env_kwargs,
+    )
+    if self.vec_env_wrapper is not None:
+        env = self.vec_env_wrapper(env)
+    return self._maybe_normalize(env, eval_env)
+
+
+_zoo_create_test_env = rl_zoo3.utils.create_test_env
+
+
+def create_test_env(
+    env_id: str,
+    n_envs: int = 1,
+    stats_path: str | None = None,
+    seed: int = 0,
+    log_dir: str | None = None,
+    should_render: bool = True,
+    hyperparams: dict[str, Any] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    vec_env_cls: type[VecEnv] | None = None,
+    vec_env_kwargs: dict[str, Any] | None = None,
+) -> VecEnv:
+    """
+    rl-zoo's ``create_test_env`` (enjoy, record_video, benchmarks) that builds the ``mt/`` task groups as one multitask
+    VecEnv (at least one column per task) with the run's saved ``VecNormalize`` statistics; other ids go to the zoo's.
+    """
+    tasks = MULTITASK_GROUPS.get(env_id)
+    if tasks is None:
+        return _zoo_create_test_env(
+            env_id, n_envs, stats_path, seed, log_dir, should_render, hyperparams, env_kwargs, vec_env_cls, vec_env_kwargs
+        )
+    hyperparams = hyperparams or {}
+    env: VecEnv = make_multitask_vec_env(
+        tasks,
+        n_envs_per_task=max(n_envs // len(tasks), 1),
+        seed=seed,
+        env_kwargs={task: env_kwargs for task in tasks} if env_kwargs else None,
+        monitor_dir=log_dir,
+        wrapper_class=rl_zoo3.utils.get_wrapper_class(hyperparams),
+        vec_env_cls=vec_env_cls,
+        vec_env_kwargs=vec_env_kwargs,
+    )
+    if stats_path is not None and hyperparams.get("normalize"):
+        env = VecNormalize.load(os.path.join(stats_path, "vecnormalize.pkl"), env)
+        env.training, env.norm_reward = False, False
+    return env
+
+
 def register_zoo() -> None:
     """
-    Register our env ids, our algorithms (with their Optuna samplers) in ``rl_zoo3.utils.ALGOS``, and our replay
-    buffer classes where the zoo resolves a yml's ``replay_buffer_class`` name.
+    Register our env ids, our algorithms (with their Optuna samplers) in ``rl_zoo3.utils.ALGOS``, our replay
+    buffer classes where the zoo resolves a yml's ``replay_buffer_class`` name, and the ``mt/`` task groups in the
+    zoo's env creation and evaluation.
     Idempotent; must run before the zoo builds its argument parser (``--algo`` choices).
     """
     register_envs()
     # The zoo evaluates a yml's `replay_buffer_class: HerSequenceReplayBuffer` in its exp_manager's namespace.
     for name in common.__all__:
         setattr(rl_zoo3.exp_manager, name, getattr(common, name))
+    # mt/ task groups: one VecEnv with a column per task, evaluated per task (on other envs both are the zoo's own)
+    ExperimentManager._preprocess_hyperparams = preprocess_hyperparams  # type: ignore[method-assign]
+    ExperimentManager.create_envs = create_envs  # type: ignore[method-assign]
+    rl_zoo3.exp_manager.EvalCallback = MultitaskEvalCallback  # type: ignore[misc]
+    rl_zoo3.enjoy.create_test_env = create_test_env  # type: ignore[assignment]
+    rl_zoo3.record_video.create_test_env = create_test_env  # type: ignore[assignment]
     for name, algorithm in package_algorithms().items():
         ALGOS[name] = algorithm
         if name in SAMPLERS:

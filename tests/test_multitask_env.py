@@ -120,3 +120,49 @@ class DictObservation(gym.ObservationWrapper):
 
     def observation(self, observation):
         return {"state": observation}
+
+
+def test_task_groups_are_registered_and_say_how_to_build_them():
+    from sb3_tdmpc.envs import MULTITASK_GROUPS
+
+    assert set(MULTITASK_GROUPS) <= set(gym.registry)
+    with pytest.raises(ValueError, match="make_multitask_vec_env"):
+        gym.make("mt/dmc-cartpole-v0")
+
+
+def test_eval_callback_reports_every_task(tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    from sb3_tdmpc.common.callbacks import MultitaskEvalCallback
+
+    model = TDMPC2("MultiInputPolicy", make_multitask_vec_env(TASKS, seed=0), seed=0, **small_kwargs(learning_starts=20))
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = MultitaskEvalCallback(
+        make_multitask_vec_env(TASKS, seed=1), n_eval_episodes=4, eval_freq=15, log_path=str(tmp_path)
+    )
+    model.learn(60, callback=callback)  # 30 steps of 2 columns: evaluations at 15 and 30
+    with np.load(tmp_path / "evaluations.npz") as log:
+        assert log["task_names"].tolist() == TASKS
+        assert log["episode_tasks"].shape == log["results"].shape == (2, 4)
+        # aligned with evaluate_policy's episodes: Pendulum's last 200 steps, Reacher's 50
+        lengths = np.where(log["episode_tasks"] == 0, 200, 50)
+        np.testing.assert_array_equal(log["ep_lengths"], lengths)
+        results, episode_tasks = log["results"][-1], log["episode_tasks"][-1]
+    progress = np.genfromtxt(tmp_path / "progress.csv", delimiter=",", names=True, deletechars="")
+    last = progress[-1]
+    for index, task in enumerate(TASKS):
+        assert last[f"eval/{task}/mean_reward"] == pytest.approx(results[episode_tasks == index].mean(), rel=1e-5)
+    task_means = [results[episode_tasks == index].mean() for index in range(2)]
+    assert last["eval/task_mean_reward"] == pytest.approx(np.mean(task_means), rel=1e-5)
+
+
+def test_eval_callback_is_sb3_s_on_a_single_task_env(tmp_path):
+    from sb3_tdmpc.common.callbacks import MultitaskEvalCallback
+
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs(learning_starts=20))
+    callback = MultitaskEvalCallback(model.get_env(), n_eval_episodes=1, eval_freq=30, log_path=str(tmp_path))
+    model.learn(30, callback=callback)
+    with np.load(tmp_path / "evaluations.npz") as log:
+        assert sorted(log.keys()) == ["ep_lengths", "results", "timesteps"]
+    with pytest.warns(UserWarning, match="multiple"):
+        MultitaskEvalCallback(make_multitask_vec_env(TASKS), n_eval_episodes=3)

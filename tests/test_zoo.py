@@ -75,6 +75,9 @@ YML_ENV_IDS = [
     *[f"mw/{task}-v3" for task in "reach push pick-place door-open drawer-close button-press window-open assembly".split()],
     "FetchReach-v4",
     "FetchPush-v4",
+    "mt/dmc-cartpole-v0",
+    "mt/dmc-walker-v0",
+    "mt/dmc-mixed-v0",
 ]
 
 
@@ -156,11 +159,11 @@ def test_yml_files_cover_the_same_env_ids():
     for algo, config in configs.items():
         for env_id, hyperparams in config.items():
             assert {"n_timesteps", "policy"} <= set(hyperparams), f"{algo} {env_id}"
-            expected_policy = "MultiInputPolicy" if env_id.startswith("Fetch") else "MlpPolicy"
+            expected_policy = "MultiInputPolicy" if env_id.startswith(("Fetch", "mt/")) else "MlpPolicy"
             assert hyperparams["policy"] == expected_policy
     for env_id in YML_ENV_IDS:
         hyperparams = configs["tdmpc2"][env_id]
-        if env_id.startswith(("dmc/", "mw/")):
+        if env_id.startswith(("dmc/", "mw/", "mt/dmc")):
             assert hyperparams["episodic"] is False
         assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"] == configs["tdmpc"][env_id]["n_timesteps"]
     # the official per-task settings of TD-MPC (cfgs/tasks/humanoid.yaml, dog.yaml)
@@ -254,6 +257,24 @@ def test_fetch_reach_trains_with_hindsight_relabeling(tmp_path: Path):
     result = train(*common, "-n", "100", "-i", str(run / "FetchReach-v4.zip"), cwd=tmp_path)
     assert "Loading replay buffer" in result.stdout
     assert_zoo_run(tmp_path / "logs" / "tdmpc2" / "FetchReach-v4_2", "FetchReach-v4")
+
+
+@pytest.mark.skipif(not HAS_DMC, reason="needs dm_control and shimmy (pip install sb3-tdmpc[envs])")
+def test_task_group_trains_one_column_per_task_and_evaluates_each(tmp_path: Path):
+    common = ["--algo", "tdmpc2", "--env", "mt/dmc-cartpole-v0", "-f", "logs"]
+    result = train(*common, *TDMPC2_TINY, "-n", "100", "--eval-freq", "100", "--eval-episodes", "4", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc2" / "mt-dmc-cartpole-v0_1"
+    assert_zoo_run(run, "mt-dmc-cartpole-v0")
+    assert sorted(path.name for path in run.glob("*.monitor.csv")) == [f"{column}.monitor.csv" for column in range(4)]
+    assert "Using 4 environments" in result.stdout  # n_envs (1) per task
+    with np.load(run / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [100]  # --eval-freq counts env steps of all columns, as for any VecEnv
+        assert sorted(log["episode_tasks"][0]) == [0, 1, 2, 3]
+        assert log["task_names"][2] == "dmc/cartpole-swingup-v0"
+    for task in ("cartpole-balance", "cartpole-swingup"):  # (the logger's table cuts the longer names)
+        assert f"{task}/mean_reward" in result.stdout
+    result = run_module("sb3_tdmpc.enjoy", *common, "--no-render", "-n", "20", cwd=tmp_path)
+    assert "mt-dmc-cartpole-v0.zip" in result.stdout
 
 
 @pytest.mark.parametrize("algo", ALGO_NAMES)

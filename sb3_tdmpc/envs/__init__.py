@@ -6,6 +6,8 @@ Gymnasium ids for the TD-MPC2 paper's benchmark protocol.
   500 agent steps (1000 simulator steps) per episode.
 - ``mw/<task>-v3`` (``mw/reach-v3``, ``mw/pick-place-v3``): Meta-World v3 MT1, goal observable,
   action repeat 2, 100 agent steps per episode, ``info["is_success"]`` from ``info["success"]``.
+- ``mt/<group>-v0`` (``mt/dmc-cartpole-v0``): a group of the above run as one VecEnv, a column per task, built by
+  :func:`make_multitask_vec_env` (``sb3_tdmpc.envs.multitask``) or by the zoo's train command.
 
 The task part of an id is the task name of the paper's results (``walker-walk``, ``mw-reach``),
 see :func:`paper_task_name`. Registering is cheap: dm_control and metaworld (``pip install sb3-tdmpc[envs]``)
@@ -16,7 +18,7 @@ import re
 
 from gymnasium.envs.registration import register, registry
 
-from sb3_tdmpc.envs.multitask import MultitaskVecEnv, make_multitask_vec_env
+from sb3_tdmpc.envs.multitask import MULTITASK_GROUPS, MultitaskVecEnv, make_multitask_vec_env
 from sb3_tdmpc.envs.wrappers import ActionRepeat, MetaWorldAdapter
 
 # Paper task name -> (dm_control domain, task): the paper's DMControl tasks that ship with dm_control.
@@ -128,7 +130,7 @@ def metaworld_id(task: str) -> str:
 
 def registered_env_ids() -> list[str]:
     """
-    :return: every id that :func:`register_envs` registers
+    :return: every single-task id that :func:`register_envs` registers (the ``mt/`` groups are in MULTITASK_GROUPS)
     """
     return [dmc_id(task) for task in DMC_TASKS] + [metaworld_id(task) for task in METAWORLD_TASKS]
 
@@ -149,7 +151,8 @@ def paper_task_name(env_id: str) -> str | None:
 
 def register_envs() -> None:
     """
-    Register the ``dmc/...`` and ``mw/...`` ids in Gymnasium's registry.
+    Register the ``dmc/...`` and ``mw/...`` ids in Gymnasium's registry, and the ``mt/...`` task groups (whose
+    entry point only says how to build them: a group is a VecEnv, see :func:`make_multitask_vec_env`).
 
     Idempotent (ids already registered are left alone) and cheap: entry points are strings,
     so neither dm_control nor metaworld is imported here.
@@ -170,6 +173,9 @@ def register_envs() -> None:
                 max_episode_steps=METAWORLD_EPISODE_STEPS,
                 kwargs={"task": f"{task}-v3", "episode_steps": METAWORLD_EPISODE_STEPS},
             )
+    for group in MULTITASK_GROUPS:
+        if group not in registry:
+            register(id=group, entry_point="sb3_tdmpc.envs.multitask:refuse_single_env", kwargs={"group": group})
 
 
 register_envs()
@@ -177,6 +183,7 @@ register_envs()
 __all__ = [
     "DMC_TASKS",
     "METAWORLD_TASKS",
+    "MULTITASK_GROUPS",
     "ActionRepeat",
     "MetaWorldAdapter",
     "MultitaskVecEnv",

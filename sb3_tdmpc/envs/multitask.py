@@ -24,6 +24,28 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 OBSERVATION_KEY = "observation"
 TASK_KEY = "task"
 
+# Registered task groups (``mt/<group>-v0``): the tasks of each, one env column (or n_envs columns) per task.
+MULTITASK_GROUPS: dict[str, tuple[str, ...]] = {
+    "mt/dmc-cartpole-v0": (
+        "dmc/cartpole-balance-v0",
+        "dmc/cartpole-balance-sparse-v0",
+        "dmc/cartpole-swingup-v0",
+        "dmc/cartpole-swingup-sparse-v0",
+    ),
+    "mt/dmc-walker-v0": ("dmc/walker-stand-v0", "dmc/walker-walk-v0", "dmc/walker-run-v0"),
+    # four embodiments: observations 5, 3, 6 and 17 dimensions, actions 1, 1, 2 and 6
+    "mt/dmc-mixed-v0": ("dmc/cartpole-swingup-v0", "dmc/pendulum-swingup-v0", "dmc/reacher-easy-v0", "dmc/cheetah-run-v0"),
+}
+
+
+def refuse_single_env(group: str, **_: Any) -> gym.Env:
+    """Entry point of the ``mt/`` ids: a group of tasks is a VecEnv, not one env."""
+    raise ValueError(
+        f"{group} is a group of tasks {MULTITASK_GROUPS[group]}, which runs as one VecEnv with a column per task: "
+        f"build it with sb3_tdmpc.envs.make_multitask_vec_env(MULTITASK_GROUPS[{group!r}]), or train it with "
+        f"python -m sb3_tdmpc.train --env {group} (n_envs is per task there)."
+    )
+
 
 @dataclass(frozen=True)
 class TaskSpec:

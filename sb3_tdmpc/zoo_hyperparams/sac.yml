@@ -157,3 +157,18 @@ FetchPush-v4:
   )"
   policy_kwargs: "dict(net_arch=[512, 512, 512], n_critics=2)"
   monitor_kwargs: "dict(info_keywords=('is_success',))"
+
+# === Task groups (sb3_tdmpc.envs.MULTITASK_GROUPS: one VecEnv, n_envs columns per task) ===
+# Not in the zoo: SB3 SAC defaults, the task one-hot encoded by MultiInputPolicy.
+
+mt/dmc-cartpole-v0: &mt-defaults
+  n_timesteps: !!float 1e6
+  policy: 'MultiInputPolicy'
+
+mt/dmc-walker-v0:
+  <<: *mt-defaults
+  n_timesteps: !!float 1.5e6
+
+mt/dmc-mixed-v0:
+  <<: *mt-defaults
+  n_timesteps: !!float 2e6

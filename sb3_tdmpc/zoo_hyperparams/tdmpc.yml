@@ -150,3 +150,17 @@ FetchPush-v4:
   n_timesteps: !!float 1e6
   policy: 'MultiInputPolicy'
   monitor_kwargs: "dict(info_keywords=('is_success',))"
+
+# === Task groups (sb3_tdmpc.envs.MULTITASK_GROUPS: one VecEnv, n_envs columns per task) ===
+
+mt/dmc-cartpole-v0: &mt-defaults
+  n_timesteps: !!float 1e6
+  policy: 'MultiInputPolicy'
+
+mt/dmc-walker-v0:
+  <<: *mt-defaults
+  n_timesteps: !!float 1.5e6
+
+mt/dmc-mixed-v0:
+  <<: *mt-defaults
+  n_timesteps: !!float 2e6

@@ -141,3 +141,20 @@ FetchPush-v4:
   replay_buffer_class: HerSequenceReplayBuffer
   replay_buffer_kwargs: "dict(goal_selection_strategy='future', n_sampled_goal=4)"
   monitor_kwargs: "dict(info_keywords=('is_success',))"
+
+# === Task groups (sb3_tdmpc.envs.MULTITASK_GROUPS: one VecEnv, n_envs columns per task) ===
+# The task index reaches the model as the Discrete "task" key of a Dict observation (one-hot encoded by
+# MultiInputPolicy); budgets are totals over the tasks. Use an --eval-episodes multiple of the number of tasks.
+
+mt/dmc-cartpole-v0: &mt-defaults
+  n_timesteps: !!float 1e6
+  policy: 'MultiInputPolicy'
+  episodic: False
+
+mt/dmc-walker-v0:
+  <<: *mt-defaults
+  n_timesteps: !!float 1.5e6
+
+mt/dmc-mixed-v0:
+  <<: *mt-defaults
+  n_timesteps: !!float 2e6
