@@ -25,6 +25,7 @@ PYTHON_CUTS = {
     "eval_freq=10_000": "eval_freq=1_000",
     "learn(20_000)": "learn(300)",
     "learn(4_000)": "learn(60)",
+    "learn(3_000)": "learn(60)",
 }
 # Training flags of the zoo-style commands -> cut values (added when missing).
 TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
