@@ -10,6 +10,8 @@ folders. Then one output folder (default ``<folder>/compare/<env>_<id>/``) recei
   on the same axes when the task is in the paper's results;
 - ``results.md``: a markdown table of mean [band] at fixed steps, and the runs with their seed, training steps and
   evaluation settings as saved in their folders (``args.yml``, ``config.yml``, ``evaluations.npz``);
+- for a multitask env (``mt/...``, evaluated per task): a table per task in ``results.md`` and
+  ``learning_curves_<task>.png``;
 - ``results.pkl``: the curves in the format of the zoo's ``all_plots -o`` output, so the zoo's
   ``plot_from_file`` reads it (``python -m rl_zoo3.cli plot_from_file -i results.pkl``).
 
@@ -43,6 +45,7 @@ from matplotlib.figure import Figure
 from rl_zoo3.utils import get_latest_run_id
 from scipy import stats
 
+from sb3_tdmpc.common.callbacks import short_task_name
 from sb3_tdmpc.envs import paper_task_name
 
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
@@ -221,6 +224,38 @@ def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
         if not np.array_equal(steps[:n_evals], timesteps[0][:n_evals]):
             raise ValueError(f"The {label} runs were evaluated at different steps: {run_dirs}")
     return Curves(label, timesteps[0][:n_evals], np.stack([score[:n_evals] for score in scores]))
+
+
+def load_task_curves(label: str, run_dirs: list[Path], metric: str) -> dict[str, Curves] | None:
+    """
+    Per-task curves of runs on a multitask env (``episode_tasks`` in ``evaluations.npz``, written by
+    :class:`~sb3_tdmpc.common.callbacks.MultitaskEvalCallback`): at each evaluation, the mean over that task's episodes.
+
+    :param label: label of the curves
+    :param run_dirs: zoo run folders
+    :param metric: ``"reward"`` or ``"success"``
+    :return: task name -> curves, or None when a run has no per-task evaluations
+    """
+    key = "successes" if metric == "success" else "results"
+    per_task: dict[str, list[np.ndarray]] = {}
+    timesteps = []
+    for path in run_dirs:
+        with np.load(path / "evaluations.npz") as log:
+            if "episode_tasks" not in log:
+                return None
+            timesteps.append(log["timesteps"])
+            values, episode_tasks = log[key], log["episode_tasks"]
+            for index, task in enumerate(log["task_names"]):
+                mask = episode_tasks == index
+                # an evaluation without an episode of the task (fewer episodes than tasks) has no value for it
+                means = np.where(mask.any(axis=1), (values * mask).sum(axis=1) / np.maximum(mask.sum(axis=1), 1), np.nan)
+                per_task.setdefault(short_task_name(str(task)), []).append(means)
+    n_evals = min(len(steps) for steps in timesteps)
+    return {
+        task: Curves(label, timesteps[0][:n_evals], np.stack([run[:n_evals] for run in runs]))
+        for task, runs in per_task.items()
+        if len(runs) == len(run_dirs)
+    }
 
 
 def portable_path(path: Path, base: Path) -> str:
@@ -476,6 +511,21 @@ def write_report(
     if env_differences:
         print("WARNING: the algorithms did not see the same environment:", "; ".join(env_differences))
         lines += ["**The runs used different environment settings:** " + "; ".join(env_differences), ""]
+    task_curves = {algo: load_task_curves(algo, run_dirs, metric) for algo, run_dirs in runs.items()}
+    if all(task_curves.values()):
+        tasks = list(next(iter(task_curves.values())).keys())  # type: ignore[union-attr]
+        lines += [f"## Per task ({len(tasks)} tasks; the table above is the mean over all evaluation episodes)", ""]
+        for task in tasks:
+            curves_of_task = [by_task[task] for by_task in task_curves.values() if by_task and task in by_task]
+            lines += [
+                f"### {task}",
+                "",
+                results_table(curves_of_task, [], steps, decimals=2 if metric == "success" else 1).strip(),
+                "",
+            ]
+            draw_curves(curves_of_task, [], f"{args.env}: {task}", ylabel).savefig(
+                output / f"learning_curves_{task}.png", dpi=120
+            )
     log_folder = Path(args.log_folder)
     lines += [f"Runs in the log folder `{log_folder.resolve().name}`, with their settings as saved in their folders:", ""]
     for algo, paths in runs.items():

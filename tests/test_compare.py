@@ -186,3 +186,46 @@ def test_published_td_mpc_curves_are_drawn_when_tdmpc_is_compared(tmp_path: Path
     assert rows["TD-MPC (paper)"].startswith(f"{expected:.1f} [")
     assert list(paper_rows("--algos", "tdmpc2", "sac")) == ["TD-MPC2 (paper)", "SAC (paper)"]
     assert list(paper_rows("--algos", "sac", "--paper-algos", "tdmpc")) == ["TD-MPC (paper)"]
+
+
+def test_multitask_runs_get_a_table_and_a_plot_per_task(tmp_path: Path):
+    logs, group = tmp_path / "logs", "mt/dmc-cartpole-v0"
+    task_names = ["dmc/cartpole-balance-v0", "dmc/cartpole-swingup-v0"]
+    for algo, offset in (("tdmpc2", 0.0), ("sac", 100.0)):
+        run = write_zoo_run(logs, algo, 1, [0.0, 0.0], seed=0, eval_episodes=4, env_name="mt-dmc-cartpole-v0")
+        # 4 episodes per evaluation, in the order they finished: tasks 1, 0, 0, 1
+        episode_tasks = np.array([[1, 0, 0, 1], [1, 0, 0, 1]])
+        results = np.array([[10.0, 1.0, 3.0, 30.0], [50.0, 5.0, 7.0, 70.0]]) + offset
+        np.savez(
+            run / "evaluations",
+            timesteps=np.array([1000, 2000]),
+            results=results,
+            ep_lengths=np.full(results.shape, 500),
+            episode_tasks=episode_tasks,
+            task_names=task_names,
+        )
+    main(
+        [
+            "--algos",
+            "tdmpc2",
+            "sac",
+            "--env",
+            group,
+            "--seeds",
+            "1",
+            "-f",
+            str(logs),
+            "--plot-only",
+            "-o",
+            str(tmp_path / "out"),
+        ]
+    )
+    results = read_results(tmp_path / "out")
+    balance = results[results.index("### cartpole-balance") : results.index("### cartpole-swingup")]
+    swingup = results[results.index("### cartpole-swingup") :]
+    # the mean over each task's own episodes at each evaluation
+    assert "2.0 [2.0, 2.0]" in balance and "6.0 [6.0, 6.0]" in balance and "20.0 [20.0, 20.0]" not in balance
+    assert "102.0 [102.0, 102.0]" in balance and "106.0 [106.0, 106.0]" in balance
+    assert "20.0 [20.0, 20.0]" in swingup and "60.0 [60.0, 60.0]" in swingup and "160.0 [160.0, 160.0]" in swingup
+    for task in ("cartpole-balance", "cartpole-swingup"):
+        assert (tmp_path / "out" / f"learning_curves_{task}.png").is_file()
