@@ -335,3 +335,21 @@ def test_tdmpc2_learns_saves_and_reloads_with_her(tmp_path):
     samples = loaded.replay_buffer.sample(16)
     assert (samples.observations["desired_goal"][:, : n_relabeled(loaded.replay_buffer, 16), 0] != -5).all()
     vec_env.close()
+
+
+def test_tdmpc_trains_on_relabeled_windows():
+    from sb3_tdmpc import TDMPC
+    from tests.conftest import small_tdmpc_kwargs
+
+    vec_env = make_vec_env()
+    model = TDMPC(
+        "MultiInputPolicy",
+        vec_env,
+        replay_buffer_class=HerSequenceReplayBuffer,
+        seed=0,
+        **small_tdmpc_kwargs(learning_starts=20, buffer_size=400),
+    )
+    model.learn(40)
+    assert model.replay_buffer.env is vec_env and model.replay_buffer.n_added == 40
+    assert model._n_updates >= 20  # the seed-phase burst and the updates after it sampled relabeled windows
+    vec_env.close()
