@@ -35,6 +35,8 @@ class MPPIConfig:
         equally; ``temperature`` is then unused), see :func:`plan`
     :param momentum: weight of the previous mean in each refit, ``mean <- momentum * mean + (1 - momentum) * elite_mean``
         (TD-MPC: 0.1; TD-MPC2: 0, the elite mean alone)
+    :param task_discounts: multitask TD-MPC2: the discount of each task, in task-index order (the policy gives
+        :func:`plan` the discount of each environment's task); None: ``discount`` for every environment
     """
 
     horizon: int = 3
@@ -49,6 +51,7 @@ class MPPIConfig:
     episodic: bool = False
     planner: str = "mppi"
     momentum: float = 0.0
+    task_discounts: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -68,6 +71,10 @@ class MPPIConfig:
             raise ValueError(f"Need 0 < min_std ({self.min_std}) <= max_std ({self.max_std}).")
         if not 0 <= self.momentum < 1:
             raise ValueError(f"momentum={self.momentum} must be in [0, 1) (the weight of the previous mean in each refit).")
+        if self.task_discounts is not None:
+            self.task_discounts = tuple(float(value) for value in self.task_discounts)
+            if not self.task_discounts or not all(0 < value <= 1 for value in self.task_discounts):
+                raise ValueError(f"task_discounts={self.task_discounts}: need one discount in (0, 1] per task.")
 
 
 @dataclass(frozen=True)
@@ -124,6 +131,9 @@ class PlanningModel(Protocol):
     """
     What :func:`plan` needs of a world model. The leading dimensions of ``z`` and ``action`` broadcast against each
     other in ``next`` and ``predicted_reward`` (a latent (n, 1, latent_dim) shared by actions (n, k, action_dim)).
+    :func:`plan` passes every latent with the environment as its first dimension, (n_envs, ..., latent_dim), so that a
+    multitask model can condition each environment on its own task
+    (:class:`~sb3_tdmpc.common.world_model.TaskConditionedModel`).
     """
 
     action_dim: int
@@ -159,7 +169,7 @@ class Plan(NamedTuple):
 
 
 def rollout_return(
-    model: PlanningModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig
+    model: PlanningModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, discount: th.Tensor | None = None
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
     Discounted reward of action sequences ``sum_t gamma^t R(z_t, a_t)`` (stopped after a predicted termination when
@@ -170,16 +180,19 @@ def rollout_return(
         (e.g. (n_envs, 1, latent_dim) for actions (H, n_envs, k, action_dim): the first step shares each env's latent)
     :param actions: action sequences (H, ..., action_dim)
     :param config: planner settings (discount, episodic)
+    :param discount: discount of each sequence, broadcasting against the returns (..., 1) (e.g. (n_envs, 1, 1): one
+        per env, the multitask per-task discounts); None: ``config.discount``
     :return: the discounted return (..., 1), the "not terminated" mask (..., 1) and the final latents (..., latent_dim)
     """
     value = th.zeros((), device=z.device, dtype=z.dtype)
     alive = th.ones((), device=z.device, dtype=z.dtype)
-    discount = 1.0
+    step_discount = config.discount if discount is None else discount
+    weight: th.Tensor | float = 1.0
     for action in actions.unbind(0):
         reward = model.predicted_reward(z, action)
         z = model.next(z, action)
-        value = value + discount * alive * reward
-        discount *= config.discount
+        value = value + weight * alive * reward
+        weight = weight * step_discount
         if config.episodic:
             # A termination logit above 0 means p(termination) > 0.5.
             alive = alive * (model.termination(z) <= 0).to(z.dtype)
@@ -187,7 +200,12 @@ def rollout_return(
 
 
 def estimate_value(
-    model: PlanningModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, generator: th.Generator | None = None
+    model: PlanningModel,
+    z: th.Tensor,
+    actions: th.Tensor,
+    config: MPPIConfig,
+    generator: th.Generator | None = None,
+    discount: th.Tensor | None = None,
 ) -> th.Tensor:
     """
     Value of action sequences: ``sum_t gamma^t R(z_t, a_t) + gamma^H V(z_H)`` with the model's terminal value
@@ -199,10 +217,12 @@ def estimate_value(
     :param actions: action sequences (H, N, action_dim)
     :param config: planner settings (discount, episodic)
     :param generator: random generator (policy sample, Q heads)
+    :param discount: discount of each sequence, broadcasting against the values (N, 1); None: ``config.discount``
     :return: values (N, 1)
     """
-    value, alive, z = rollout_return(model, z, actions, config)
-    return value + config.discount ** actions.shape[0] * alive * model.terminal_value(z, generator)
+    value, alive, z = rollout_return(model, z, actions, config, discount)
+    step_discount = config.discount if discount is None else discount
+    return value + step_discount ** actions.shape[0] * alive * model.terminal_value(z, generator)
 
 
 @th.no_grad()
@@ -215,6 +235,8 @@ def plan(
     generator: th.Generator | None = None,
     horizon: int | None = None,
     min_std: float | None = None,
+    action_mask: th.Tensor | None = None,
+    discount: th.Tensor | None = None,
 ) -> Plan:
     """
     MPPI (TD-MPC2, Alg. 1; TD-MPC, Alg. 1): sample sequences around the mean (plus policy rollouts), score them with the
@@ -242,6 +264,10 @@ def plan(
         ``config.horizon``. The warm start's first ``horizon`` steps are used, and the returned one keeps the length of
         the given one (zeros past the shifted mean), so that a state of one shape serves every horizon
     :param min_std: lower bound of the std in this plan (TD-MPC's std schedule); None: ``config.min_std``
+    :param action_mask: multitask: 1 on the action entries of each environment's task, 0 on its padding (n_envs,
+        action_dim); the sampled sequences, the refitted mean and std are multiplied by it (TD-MPC2's multitask
+        planning), so the padded entries of every plan are exactly 0. None: every entry is planned
+    :param discount: discount of each environment (n_envs,) (multitask: its task's); None: ``config.discount``
     :return: the plan
     """
     horizon = config.horizon if horizon is None else horizon
@@ -252,7 +278,11 @@ def plan(
         raise ValueError(f"Need 0 < min_std ({min_std}) <= max_std ({config.max_std}).")
     n_envs, action_dim = z.shape[0], model.action_dim
     num_samples, num_pi = config.num_samples, config.num_pi_trajs
-    final_discount = config.discount**horizon
+    # Per env, shaped like the returns (n_envs, num_samples, 1).
+    env_discount = None if discount is None else discount.view(n_envs, 1, 1).to(z.dtype)
+    final_discount = (config.discount if env_discount is None else env_discount) ** horizon
+    # (1, n_envs, 1, A): broadcasts against the sequences (H, n_envs, num_samples, A) and their mean/std (H, n_envs, A)
+    sequence_mask = None if action_mask is None else action_mask.view(1, n_envs, 1, action_dim).to(z.dtype)
     z_env = z.unsqueeze(1)  # (n_envs, 1, latent): shared by all sequences of an env
 
     def randn(*shape: int) -> th.Tensor:
@@ -261,13 +291,13 @@ def plan(
     # Sequences laid out (H, n_envs, num_samples, A); the first num_pi of each env come from the policy prior.
     actions = th.empty(horizon, n_envs, num_samples, action_dim, device=z.device, dtype=z.dtype)
     if num_pi > 0:
-        z_pi = z.repeat_interleave(num_pi, dim=0)
+        z_pi = z.repeat_interleave(num_pi, dim=0).view(n_envs, num_pi, -1)
         for t in range(horizon):
             pi_action = model.policy_action(z_pi, generator)
-            actions[t, :, :num_pi] = pi_action.view(n_envs, num_pi, action_dim)
+            actions[t, :, :num_pi] = pi_action
             if t < horizon - 1:
                 z_pi = model.next(z_pi, pi_action)
-        pi_return, pi_alive, pi_final_z = rollout_return(model, z_env, actions[:, :, :num_pi], config)
+        pi_return, pi_alive, pi_final_z = rollout_return(model, z_env, actions[:, :, :num_pi], config, env_discount)
 
     mean = warm_start_mean[:, :horizon].transpose(0, 1).to(z.dtype)  # (H, n_envs, A)
     std = th.full_like(mean, config.max_std)
@@ -275,7 +305,9 @@ def plan(
         noise = randn(horizon, n_envs, num_samples - num_pi, action_dim)
         sampled = actions[:, :, num_pi:]
         th.addcmul(mean.unsqueeze(2), std.unsqueeze(2), noise, out=sampled).clamp_(-1, 1)
-        value, alive, final_z = rollout_return(model, z_env, sampled, config)
+        if sequence_mask is not None:
+            sampled.mul_(sequence_mask)
+        value, alive, final_z = rollout_return(model, z_env, sampled, config, env_discount)
         if num_pi > 0:
             value, alive = th.cat([pi_return, value], dim=1), th.cat([pi_alive, alive], dim=1)
             final_z = th.cat([pi_final_z, final_z], dim=1)
@@ -292,6 +324,8 @@ def plan(
         elite_mean = (weight * elite_actions).sum(dim=2)
         std = (weight * (elite_actions - elite_mean.unsqueeze(2)).pow(2)).sum(dim=2).sqrt().clamp(min_std, config.max_std)
         mean = config.momentum * mean + (1 - config.momentum) * elite_mean if config.momentum > 0 else elite_mean
+        if sequence_mask is not None:
+            mean, std = mean * sequence_mask[:, :, 0], std * sequence_mask[:, :, 0]
 
     chosen = th.multinomial(elite_weight, 1, generator=generator)  # (n_envs, 1)
     action = elite_actions[0].gather(1, chosen[:, :, None].expand(-1, -1, action_dim)).squeeze(1)

@@ -20,7 +20,7 @@ class PolicySample(NamedTuple):
     action: th.Tensor  # tanh-squashed sample, (..., action_dim)
     mean: th.Tensor  # tanh of the Gaussian mean, (..., action_dim)
     log_std: th.Tensor  # (..., action_dim)
-    scaled_entropy: th.Tensor  # -(Gaussian log-prob before tanh) * action_dim, (..., 1)
+    scaled_entropy: th.Tensor  # -(Gaussian log-prob before tanh) * action_dim (the task's own, multitask), (..., 1)
     entropy: th.Tensor  # -(log-prob of the squashed sample), (..., 1)
 
 
@@ -28,6 +28,13 @@ class WorldModel(nn.Module):
     """
     TD-MPC2's implicit, decoder-free world model (Hansen et al., 2024). Every MLP is made of
     ``Linear -> LayerNorm -> Mish`` blocks; latents are SimNorm-normalised.
+
+    Multitask mode (``action_masks`` given, TD-MPC2 Sec. 3.4): a learned task embedding (``nn.Embedding`` with
+    ``max_norm=1``) is concatenated to the input of every network, as in the official code: the observation
+    (``[obs, emb]``), dynamics, reward and Q heads (``[z, emb, a]``), termination and policy prior (``[z, emb]``). Every
+    method then takes the task index of its inputs (a long tensor whose shape broadcasts against their leading
+    dimensions, e.g. (B,) for latents (H, B, latent_dim)), and the policy prior leaves the padded action entries of
+    each task at 0 (:meth:`pi`). Single-task models take ``task=None`` everywhere.
 
     :param encoder: network mapping (preprocessed) observations to ``encoder_out_dim`` features; the world model
         adds the SimNorm output block to ``latent_dim``
@@ -46,6 +53,10 @@ class WorldModel(nn.Module):
     :param log_std_max: upper bound of the policy prior log-std
     :param precision: "float32" or "bfloat16": the dtype of the matrix products (:mod:`~sb3_tdmpc.common.precision`;
         everything else is float32 either way)
+    :param action_masks: multitask mode: (n_tasks, action_dim), 1 on each task's own action entries and 0 on its
+        padding; ``encoder`` then takes the observation with the task embedding concatenated (``encoder_out_dim`` is
+        still its output size). None: a single-task model
+    :param task_dim: size of the task embedding (multitask mode)
     """
 
     def __init__(
@@ -65,6 +76,8 @@ class WorldModel(nn.Module):
         log_std_min: float = -10.0,
         log_std_max: float = 2.0,
         precision: str = "float32",
+        action_masks: th.Tensor | None = None,
+        task_dim: int = 96,
     ):
         super().__init__()
         if num_q < 2:
@@ -84,13 +97,24 @@ class WorldModel(nn.Module):
         self.episodic = episodic
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max
+        self.task_embedding: nn.Embedding | None = None
+        if action_masks is not None:
+            if action_masks.dim() != 2 or action_masks.shape[1] != action_dim or action_masks.shape[0] < 1:
+                raise ValueError(
+                    f"action_masks of shape {tuple(action_masks.shape)}: expected (n_tasks, action_dim={action_dim})."
+                )
+            self.task_embedding = nn.Embedding(action_masks.shape[0], task_dim, max_norm=1)
+            self.register_buffer("action_masks", action_masks.float().clone())
+        self.task_dim = task_dim if action_masks is not None else 0
+        # what every network reads besides its own input: the task embedding, in multitask mode
+        z_dim = latent_dim + self.task_dim
         hidden = [mlp_dim, mlp_dim]
         self.encoder = nn.Sequential(encoder, mlp(encoder_out_dim, [], latent_dim, output_activation=SimNorm(simnorm_dim)))
-        self.dynamics = mlp(latent_dim + action_dim, hidden, latent_dim, output_activation=SimNorm(simnorm_dim))
-        self.reward_head = mlp(latent_dim + action_dim, hidden, num_bins)
-        self.termination_head = mlp(latent_dim, hidden, 1) if episodic else None
-        self.policy_prior = mlp(latent_dim, hidden, 2 * action_dim)
-        self.q_ensemble = QEnsemble(num_q, latent_dim + action_dim, hidden, num_bins, dropout)
+        self.dynamics = mlp(z_dim + action_dim, hidden, latent_dim, output_activation=SimNorm(simnorm_dim))
+        self.reward_head = mlp(z_dim + action_dim, hidden, num_bins)
+        self.termination_head = mlp(z_dim, hidden, 1) if episodic else None
+        self.policy_prior = mlp(z_dim, hidden, 2 * action_dim)
+        self.q_ensemble = QEnsemble(num_q, z_dim + action_dim, hidden, num_bins, dropout)
         self.register_buffer("bins", th.linspace(vmin, vmax, num_bins))
         # Running 5-95 percentile range of Q, used to scale the policy objective (S in the paper).
         self.register_buffer("q_scale", th.ones(1))
@@ -110,12 +134,17 @@ class WorldModel(nn.Module):
         set_matmul_dtype(self, DTYPES[precision])
 
     def _init_weights(self) -> None:
-        """Truncated normal (std 0.02) weights, zero biases, zero last layer of the reward and Q heads."""
+        """
+        Truncated normal (std 0.02) weights, zero biases, zero last layer of the reward and Q heads; task embeddings
+        uniform in [-0.02, 0.02] (as the official code).
+        """
         for module in self.modules():
             if isinstance(module, nn.Linear | EnsembleLinear):
                 nn.init.trunc_normal_(module.weight, std=0.02)
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
+            elif isinstance(module, nn.Embedding):
+                nn.init.uniform_(module.weight, -0.02, 0.02)
         nn.init.zeros_(self.reward_head[-1].weight)
         nn.init.zeros_(self.q_ensemble.output_linear.weight)
 
@@ -139,63 +168,104 @@ class WorldModel(nn.Module):
         self.target_q.train(False)
         return self
 
-    def encode(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+    @property
+    def multitask(self) -> bool:
+        """Whether the networks are conditioned on a task embedding."""
+        return self.task_embedding is not None
+
+    def with_task(self, x: th.Tensor, task: th.Tensor | None, detach: bool = False) -> th.Tensor:
         """
-        :param obs: preprocessed observations (..., *obs_shape) or a dict of them
+        ``x`` with the embedding of its task concatenated (multitask mode), ``x`` itself for a single-task model.
+
+        :param x: inputs (..., features)
+        :param task: task index of the inputs (long), its shape broadcasting against ``x.shape[:-1]``; None for a
+            single-task model
+        :param detach: the embedding without gradient
+        :return: (..., features + task_dim)
+        """
+        if self.task_embedding is None:
+            if task is not None:
+                raise ValueError("This world model is single-task: call it with task=None.")
+            return x
+        if task is None:
+            raise ValueError("This world model is multitask: every call needs the task index of its inputs.")
+        # The lookup renormalises the looked-up rows of the embedding weight in place to norm <= 1 (max_norm).
+        embedding = self.task_embedding(task)
+        embedding = embedding.detach() if detach else embedding
+        return th.cat([x, embedding.expand(*x.shape[:-1], self.task_dim)], dim=-1)
+
+    def encode(self, obs: th.Tensor | dict[str, th.Tensor], task: th.Tensor | None = None) -> th.Tensor:
+        """
+        :param obs: preprocessed observations (..., *obs_shape) or a dict of them (single-task); in multitask mode
+            the (padded) observation vectors (..., obs_dim)
+        :param task: their task index (multitask mode), see :meth:`with_task`
         :return: latent states (..., latent_dim)
         """
-        return self.encoder(obs)
+        if task is None and self.task_embedding is None:
+            return self.encoder(obs)
+        return self.encoder(self.with_task(obs, task))  # type: ignore[arg-type]
 
-    def next(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+    def next(self, z: th.Tensor, action: th.Tensor, task: th.Tensor | None = None) -> th.Tensor:
         """
         Latent dynamics ``d(z, a)``. The leading dimensions of ``z`` and ``action`` broadcast against each other: a
-        latent (n, 1, latent_dim) shared by actions (n, k, action_dim) goes through the first layer once.
+        latent (n, 1, latent_dim) shared by actions (n, k, action_dim) goes through the first layer once (the task,
+        multitask mode, broadcasts against those of ``z``).
         """
-        return mlp_on_cat(self.dynamics, z, action)
+        return mlp_on_cat(self.dynamics, self.with_task(z, task), action)
 
-    def reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """Reward logits ``R(z, a)``, shape (..., num_bins); ``z`` and ``action`` broadcast as in :meth:`next`."""
-        return mlp_on_cat(self.reward_head, z, action)
+    def reward(self, z: th.Tensor, action: th.Tensor, task: th.Tensor | None = None) -> th.Tensor:
+        """Reward logits ``R(z, a)``, shape (..., num_bins); ``z``, ``action`` and ``task`` as in :meth:`next`."""
+        return mlp_on_cat(self.reward_head, self.with_task(z, task), action)
 
-    def predicted_reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+    def predicted_reward(self, z: th.Tensor, action: th.Tensor, task: th.Tensor | None = None) -> th.Tensor:
         """The scalar reward of the reward distribution, ``two_hot_inv(R(z, a))``, shape (..., 1) (for the planner)."""
-        return two_hot_inv(self.reward(z, action), self.bins)
+        return two_hot_inv(self.reward(z, action, task), self.bins)
 
-    def termination(self, z: th.Tensor) -> th.Tensor:
+    def termination(self, z: th.Tensor, task: th.Tensor | None = None) -> th.Tensor:
         """Termination logit of a (predicted) latent state, shape (..., 1)."""
         if self.termination_head is None:
             raise RuntimeError("This world model has no termination head (episodic=False).")
-        return self.termination_head(z)
+        return self.termination_head(self.with_task(z, task))
 
-    def pi(self, z: th.Tensor, generator: th.Generator | None = None) -> PolicySample:
+    def pi(self, z: th.Tensor, generator: th.Generator | None = None, task: th.Tensor | None = None) -> PolicySample:
         """
-        Sample the tanh-squashed Gaussian policy prior.
+        Sample the tanh-squashed Gaussian policy prior. In multitask mode the mean, log-std and noise are multiplied
+        by the task's action mask (the padded entries of the sample are exactly 0), and ``scaled_entropy`` scales by
+        the task's own action dimension (as the official code); the Gaussian log-prob counts the normalising constant
+        of the task's own entries only (the official code counts every entry: a constant, so the gradients are the
+        same).
 
         :param z: latent states (..., latent_dim)
         :param generator: random generator for the Gaussian noise (None: global RNG)
+        :param task: their task index (multitask mode), see :meth:`with_task`
         :return: the sample and its statistics
         """
-        mean, raw_log_std = self.policy_prior(z).chunk(2, dim=-1)
+        mean, raw_log_std = self.policy_prior(self.with_task(z, task)).chunk(2, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (th.tanh(raw_log_std) + 1)
         eps = th.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        gaussian_log_prob = (-0.5 * eps.pow(2) - log_std).sum(-1, keepdim=True) - 0.5 * math.log(2 * math.pi) * self.action_dim
+        action_dims: th.Tensor | int = self.action_dim
+        if task is not None:
+            mask = self.action_masks[task]
+            mean, log_std, eps = mean * mask, log_std * mask, eps * mask
+            action_dims = mask.sum(-1, keepdim=True)
+        gaussian_log_prob = (-0.5 * eps.pow(2) - log_std).sum(-1, keepdim=True) - 0.5 * math.log(2 * math.pi) * action_dims
         action = th.tanh(mean + eps * log_std.exp())
         squashed_log_prob = gaussian_log_prob - th.log(th.relu(1 - action.pow(2)) + 1e-6).sum(-1, keepdim=True)
         return PolicySample(
             action=action,
             mean=th.tanh(mean),
             log_std=log_std,
-            scaled_entropy=-gaussian_log_prob * self.action_dim,
+            scaled_entropy=-gaussian_log_prob * action_dims,
             entropy=-squashed_log_prob,
         )
 
-    def policy_action(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+    def policy_action(self, z: th.Tensor, generator: th.Generator | None = None, task: th.Tensor | None = None) -> th.Tensor:
         """A sample of the policy prior (the planner's policy sequences), shape (..., action_dim)."""
-        return self.pi(z, generator).action
+        return self.pi(z, generator, task).action
 
-    def terminal_value(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+    def terminal_value(self, z: th.Tensor, generator: th.Generator | None = None, task: th.Tensor | None = None) -> th.Tensor:
         """``Q_avg(z, pi(z))``: 2 random heads at a policy sample, the planner's terminal value; shape (..., 1)."""
-        return self.Q(z, self.pi(z, generator).action, "avg", generator=generator)
+        return self.Q(z, self.pi(z, generator, task).action, "avg", generator=generator, task=task)
 
     def Q(
         self,
@@ -205,6 +275,7 @@ class WorldModel(nn.Module):
         target: bool = False,
         detach: bool = False,
         generator: th.Generator | None = None,
+        task: th.Tensor | None = None,
     ) -> th.Tensor:
         """
         Q-ensemble. ``"all"`` returns the logits of every head; ``"min"``/``"avg"`` evaluate only 2 random heads and
@@ -214,11 +285,13 @@ class WorldModel(nn.Module):
         :param action: actions (..., action_dim)
         :param return_type: "min", "avg" or "all"
         :param target: use the Polyak-averaged target heads
-        :param detach: no gradient to the Q parameters (the policy update)
+        :param detach: no gradient to the Q parameters nor to the task embedding (the policy update)
         :param generator: random generator choosing the 2 heads (None: global RNG)
+        :param task: their task index (multitask mode), see :meth:`with_task`
         :return: (..., 1) for min/avg, (num_q, ..., num_bins) logits for all
         """
         leading_shape = z.shape[:-1]
+        z = self.with_task(z, task, detach)
         x: th.Tensor | tuple[th.Tensor, th.Tensor]
         if action.requires_grad and not z.requires_grad and th.is_grad_enabled():
             # Policy update: only the action part of the first layer needs a backward pass.
@@ -253,3 +326,38 @@ class WorldModel(nn.Module):
         """Parameters trained by the model loss (all but the policy prior and the target heads)."""
         excluded = {id(p) for p in self.policy_prior.parameters()} | {id(p) for p in self.target_q.parameters()}
         return [p for p in self.parameters() if id(p) not in excluded]
+
+
+class TaskConditionedModel:
+    """
+    A multitask :class:`WorldModel` seen by the planner (:class:`~sb3_tdmpc.common.planner.PlanningModel`) for one
+    batch of environments: every call passes the task of each environment along. The planner lays out every latent
+    and action it hands to the model with the environment first, (n_envs, ..., features), so the task of environment
+    ``i`` is reshaped to (n_envs, 1, ..., 1) to broadcast against the other leading dimensions.
+
+    :param model: a multitask world model
+    :param task: task index of each environment (n_envs,), long
+    """
+
+    def __init__(self, model: WorldModel, task: th.Tensor):
+        self.model = model
+        self.task = task
+        self.action_dim = model.action_dim
+
+    def _task_of(self, z: th.Tensor) -> th.Tensor:
+        return self.task.view(-1, *[1] * (z.dim() - 2))
+
+    def next(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return self.model.next(z, action, self._task_of(z))
+
+    def predicted_reward(self, z: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return self.model.predicted_reward(z, action, self._task_of(z))
+
+    def policy_action(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        return self.model.policy_action(z, generator, self._task_of(z))
+
+    def terminal_value(self, z: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
+        return self.model.terminal_value(z, generator, self._task_of(z))
+
+    def termination(self, z: th.Tensor) -> th.Tensor:
+        return self.model.termination(z, self._task_of(z))

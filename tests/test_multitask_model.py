@@ -1,0 +1,184 @@
+"""TD-MPC2's multitask model: task embedding, action masks in the prior and the planner, per-task discounts."""
+
+import math
+
+import pytest
+import torch as th
+
+from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan, rollout_return
+from sb3_tdmpc.common.world_model import TaskConditionedModel, WorldModel
+
+# Three tasks of 1, 2 and 3 action entries out of 3.
+MASKS = th.tensor([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 1.0, 1.0]])
+
+
+def multitask_world_model(task_dim: int = 4, episodic: bool = False) -> WorldModel:
+    encoder = th.nn.Identity()
+    return WorldModel(
+        encoder, 5 + task_dim, 3, latent_dim=16, mlp_dim=32, num_q=2, episodic=episodic, action_masks=MASKS, task_dim=task_dim
+    )
+
+
+def test_task_embedding_rows_are_renormalised_to_norm_at_most_one():
+    world_model = multitask_world_model()
+    with th.no_grad():
+        world_model.task_embedding.weight.fill_(10.0)  # norm 20 per row
+    z = th.zeros(2, 16)
+    with_task = world_model.with_task(z, th.tensor([0, 2]))
+    norms = world_model.task_embedding.weight.norm(dim=-1)
+    # the looked-up rows are scaled back to norm 1 (max_norm); task 1 was not looked up and keeps its norm
+    th.testing.assert_close(norms[[0, 2]], th.ones(2), rtol=0, atol=1e-5)
+    assert norms[1].item() == pytest.approx(20.0)
+    th.testing.assert_close(with_task[:, 16:], th.full((2, 4), 0.5), rtol=0, atol=1e-5)
+
+
+def test_task_index_is_required_by_a_multitask_model_and_refused_by_a_single_task_one():
+    world_model = multitask_world_model()
+    with pytest.raises(ValueError, match="needs the task index"):
+        world_model.next(th.zeros(2, 16), th.zeros(2, 3))
+    single_task = WorldModel(th.nn.Identity(), 5, 3, latent_dim=16, mlp_dim=32, num_q=2)
+    with pytest.raises(ValueError, match="single-task"):
+        single_task.next(th.zeros(2, 16), th.zeros(2, 3), th.tensor([0, 1]))
+
+
+def test_networks_read_the_embedding_of_the_task():
+    world_model = multitask_world_model()
+    z, action = th.rand(2, 16), th.rand(2, 3)
+    same_task, other_task = th.tensor([1, 1]), th.tensor([1, 2])
+    next_same = world_model.next(z, action, same_task)
+    next_other = world_model.next(z, action, other_task)
+    assert th.equal(next_same[0], next_other[0]) and not th.allclose(next_same[1], next_other[1])
+    # a task (B,) broadcasts against latents (H, B, latent)
+    windows = world_model.next(z.expand(4, 2, 16), action.expand(4, 2, 3), other_task)
+    th.testing.assert_close(windows, next_other.expand(4, 2, 16))
+
+
+def test_pi_masks_padded_entries_and_scales_entropy_by_the_task_action_dim():
+    world_model = multitask_world_model()
+    z, task = th.rand(6, 16), th.tensor([0, 1, 2, 0, 1, 2])
+    sample = world_model.pi(z, th.Generator().manual_seed(3), task)
+    padded = MASKS[task] == 0
+    for statistic in (sample.action, sample.mean, sample.log_std):
+        assert th.all(statistic[padded] == 0)
+    assert th.all(sample.action[~padded] != 0)
+
+    # by hand, each row on its task's own entries only
+    embedding = world_model.task_embedding.weight[task]
+    mean, raw_log_std = world_model.policy_prior(th.cat([z, embedding], -1)).chunk(2, dim=-1)
+    log_std = -10.0 + 0.5 * 12.0 * (th.tanh(raw_log_std) + 1)
+    eps = th.randn(6, 3, generator=th.Generator().manual_seed(3))
+    for row in range(6):
+        dims = int(MASKS[task[row]].sum())
+        own_eps, own_log_std = eps[row, :dims], log_std[row, :dims]
+        log_prob = (-0.5 * own_eps.pow(2) - own_log_std - 0.5 * math.log(2 * math.pi)).sum()
+        assert sample.scaled_entropy[row, 0].item() == pytest.approx(-log_prob.item() * dims, rel=1e-5)
+        action = th.tanh(mean[row, :dims] + own_eps * own_log_std.exp())
+        th.testing.assert_close(sample.action[row, :dims], action)
+
+
+class QuadraticRewardModel:
+    """Reward -(a - 0.5)^2 on every entry and zero values: an unmasked planner moves every entry to 0.5."""
+
+    action_dim = 3
+
+    def predicted_reward(self, z, a):
+        return -((a - 0.5) ** 2).sum(-1, keepdim=True)
+
+    def next(self, z, a):
+        return z.expand(*a.shape[:-1], z.shape[-1])
+
+    def policy_action(self, z, generator=None):
+        return th.zeros(*z.shape[:-1], self.action_dim)
+
+    def terminal_value(self, z, generator=None):
+        return th.zeros(*z.shape[:-1], 1)
+
+
+@pytest.mark.parametrize("iterations", [1, 6])
+def test_planning_never_moves_masked_action_dimensions(iterations):
+    # With 1 iteration the executed action is one of the samples around the warm start (nonzero on padded entries
+    # unless masked); no policy sequences, whose zero actions would be the elites.
+    config = MPPIConfig(horizon=3, iterations=iterations, num_samples=128, num_elites=16, num_pi_trajs=0)
+    task = th.tensor([0, 1, 2])
+    warm_start = th.full((3, 3, 3), 0.3)  # nonzero on the padded entries too
+    result = plan(
+        QuadraticRewardModel(),
+        th.zeros(3, 4),
+        warm_start,
+        config,
+        explore=True,
+        generator=th.Generator().manual_seed(0),
+        action_mask=MASKS[task],
+    )
+    padded = MASKS[task] == 0
+    for planned in (result.action, result.mean, result.std):
+        assert th.all(planned[padded] == 0)
+    assert th.all(result.warm_start_mean[padded.unsqueeze(1).expand(3, 3, 3)] == 0)
+    if iterations > 1:
+        th.testing.assert_close(result.mean[~padded], th.full((6,), 0.5), rtol=0, atol=0.05)
+    assert th.all(result.std[~padded] >= config.min_std)
+
+
+def test_planning_a_multitask_world_model_keeps_padded_entries_at_zero():
+    world_model = multitask_world_model(episodic=True)
+    task = th.tensor([0, 1, 2, 0])
+    config = MPPIConfig(horizon=3, iterations=2, num_samples=16, num_elites=4, num_pi_trajs=4, episodic=True)
+    z = world_model.encode(th.rand(4, 5), task)
+    result = plan(
+        TaskConditionedModel(world_model, task),
+        z,
+        th.zeros(4, 3, 3),
+        config,
+        explore=True,
+        generator=th.Generator().manual_seed(0),
+        action_mask=world_model.action_masks[task],
+        discount=th.rand(4),
+    )
+    padded = MASKS[task] == 0
+    for planned in (result.action, result.mean, result.std):
+        assert th.all(planned[padded] == 0)
+    assert th.all(result.std[~padded] >= config.min_std)
+
+
+def test_task_conditioned_model_gives_each_env_its_task():
+    world_model = multitask_world_model(episodic=True)
+    task = th.tensor([2, 0, 1])
+    conditioned = TaskConditionedModel(world_model, task)
+    z, actions = world_model.encode(th.rand(3, 5), task).unsqueeze(1), th.rand(3, 4, 3) * 2 - 1  # (n_envs, k, ...)
+    next_z = conditioned.next(z, actions)
+    for env in range(3):
+        env_task = task[env : env + 1]
+        th.testing.assert_close(next_z[env], world_model.next(z[env].expand(4, -1), actions[env], env_task))
+        th.testing.assert_close(
+            conditioned.predicted_reward(z, actions)[env], world_model.predicted_reward(z[env], actions[env], env_task)
+        )
+        th.testing.assert_close(conditioned.termination(next_z)[env], world_model.termination(next_z[env], env_task))
+    policy_actions = conditioned.policy_action(next_z, th.Generator().manual_seed(0))
+    expected = world_model.policy_action(next_z, th.Generator().manual_seed(0), task.view(3, 1))
+    th.testing.assert_close(policy_actions, expected)
+    assert th.all(policy_actions[1, :, 1:] == 0) and th.all(policy_actions[2, :, 2] == 0)
+    values = conditioned.terminal_value(next_z, th.Generator().manual_seed(0))
+    th.testing.assert_close(values, world_model.terminal_value(next_z, th.Generator().manual_seed(0), task.view(3, 1)))
+
+
+class ConstantRewardModel(QuadraticRewardModel):
+    """Reward 1 at every step, terminal value 1."""
+
+    def predicted_reward(self, z, a):
+        return th.ones(*a.shape[:-1], 1)
+
+    def terminal_value(self, z, generator=None):
+        return th.ones(*z.shape[:-1], 1)
+
+
+def test_returns_are_discounted_with_each_env_s_discount():
+    config = MPPIConfig(discount=0.99)
+    discount = th.tensor([0.5, 0.9])
+    actions = th.zeros(3, 2, 4, 3)  # (H, n_envs, k, A)
+    value, _, _ = rollout_return(ConstantRewardModel(), th.zeros(2, 1, 4), actions, config, discount.view(2, 1, 1))
+    th.testing.assert_close(value, th.tensor([1.75, 2.71]).view(2, 1, 1).expand(2, 4, 1))
+    total = estimate_value(ConstantRewardModel(), th.zeros(2, 1, 4), actions, config, discount=discount.view(2, 1, 1))
+    th.testing.assert_close(total, th.tensor([1.875, 3.439]).view(2, 1, 1).expand(2, 4, 1))
+    # without per-env discounts, config.discount
+    single, _, _ = rollout_return(ConstantRewardModel(), th.zeros(2, 1, 4), actions, config)
+    th.testing.assert_close(single, th.full((2, 4, 1), 1 + 0.99 + 0.99**2))
