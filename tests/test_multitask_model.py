@@ -1,13 +1,20 @@
 """TD-MPC2's multitask model: task embedding, action masks in the prior and the planner, per-task discounts."""
 
+import copy
 import math
 
+import numpy as np
 import pytest
 import torch as th
 
+from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.buffers import DictSequenceReplayBufferSamples
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan, rollout_return
 from sb3_tdmpc.common.world_model import TaskConditionedModel, WorldModel
+from sb3_tdmpc.envs import make_multitask_vec_env
+from tests.conftest import small_kwargs
 
+TASKS = ["Pendulum-v1", "Reacher-v5"]
 # Three tasks of 1, 2 and 3 action entries out of 3.
 MASKS = th.tensor([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 1.0, 1.0]])
 
@@ -182,3 +189,98 @@ def test_returns_are_discounted_with_each_env_s_discount():
     # without per-env discounts, config.discount
     single, _, _ = rollout_return(ConstantRewardModel(), th.zeros(2, 1, 4), actions, config)
     th.testing.assert_close(single, th.full((2, 4, 1), 1 + 0.99 + 0.99**2))
+
+
+@pytest.fixture(scope="module")
+def multitask_env():
+    env = make_multitask_vec_env(TASKS, seed=0)
+    yield env
+    env.close()
+
+
+def test_gamma_auto_gives_each_task_the_discount_of_its_episode_length(multitask_env):
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs())
+    # Pendulum: 200 steps, (40 - 1) / 40; Reacher: 50 steps, (10 - 1) / 10 = 0.9 clipped to 0.95
+    assert model.task_gammas == pytest.approx([0.975, 0.95])
+    assert model.policy.planner_config.task_discounts == pytest.approx((0.975, 0.95))
+    # the planner gets the discount and the action mask of each env's task
+    obs_tensor, _ = model.policy.obs_to_tensor(multitask_env.reset())
+    problem = model.policy.planning_problem(obs_tensor)
+    assert problem.discount.tolist() == pytest.approx([0.975, 0.95])
+    assert problem.action_mask.tolist() == [[1.0, 0.0], [1.0, 1.0]]
+    fixed = TDMPC2("MultiInputPolicy", multitask_env, seed=0, gamma=0.9, **small_kwargs())
+    assert fixed.task_gammas == [0.9, 0.9]
+
+
+def test_multitask_auto_picks_the_multitask_model_for_multitask_envs_only(multitask_env):
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs())
+    world_model = model.policy.world_model
+    assert model.multitask and world_model.task_embedding.num_embeddings == 2
+    assert world_model.task_embedding.embedding_dim == 96
+    th.testing.assert_close(world_model.action_masks, th.tensor([[1.0, 0.0], [1.0, 1.0]]))
+    small_embedding = small_kwargs()
+    small_embedding["policy_kwargs"] = {**small_embedding["policy_kwargs"], "task_dim": 8}
+    assert TDMPC2("MultiInputPolicy", multitask_env, **small_embedding).policy.world_model.task_embedding.embedding_dim == 8
+    single_task = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs())
+    assert not single_task.multitask and single_task.policy.world_model.task_embedding is None
+    one_hot = TDMPC2("MultiInputPolicy", multitask_env, seed=0, multitask=False, **small_kwargs())
+    assert one_hot.policy.world_model.task_embedding is None and one_hot.task_gammas is None
+    with pytest.raises(ValueError, match="make_multitask_vec_env"):
+        TDMPC2("MlpPolicy", "Pendulum-v1", multitask=True, **small_kwargs())
+    with pytest.raises(ValueError, match="multitask="):
+        TDMPC2("MultiInputPolicy", multitask_env, multitask="yes", **small_kwargs())
+
+
+def task_windows(task: int, horizon: int = 3, batch_size: int = 8, seed: int = 0) -> DictSequenceReplayBufferSamples:
+    """Random windows of one task of the Pendulum/Reacher env (padded obs 10, actions 2)."""
+    rng = np.random.default_rng(seed)
+    return DictSequenceReplayBufferSamples(
+        observations={
+            "observation": th.tensor(rng.normal(size=(horizon + 1, batch_size, 10)), dtype=th.float32),
+            "task": th.full((horizon + 1, batch_size, 1), task),
+        },
+        actions=th.tensor(rng.uniform(-1, 1, size=(horizon, batch_size, 2)), dtype=th.float32),
+        rewards=th.tensor(rng.normal(size=(horizon, batch_size, 1)), dtype=th.float32),
+        terminations=th.zeros(horizon, batch_size, 1),
+        planner_means=th.zeros(horizon, batch_size, 2),
+        planner_stds=th.ones(horizon, batch_size, 2),
+    )
+
+
+def test_td_targets_use_the_discount_of_the_window_s_task(multitask_env):
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs())
+    world_model = model.policy.world_model
+    with th.no_grad():  # nonzero target values, and predictions whose cross-entropy depends on the target
+        world_model.target_q.output_linear.weight.normal_()
+        world_model.q_ensemble.output_linear.weight.normal_()
+    policy_state = copy.deepcopy(model.policy.state_dict())
+
+    def value_loss(task_gammas: list[float]) -> float:
+        model.policy.load_state_dict(policy_state)
+        model.task_gammas = task_gammas
+        th.manual_seed(0)
+        return model._update(task_windows(task=1))["value_loss"].item()
+
+    reference = value_loss([0.975, 0.95])
+    assert value_loss([0.5, 0.95]) == reference  # task 0's discount does not enter task 1's windows
+    assert value_loss([0.975, 0.5]) != pytest.approx(reference, rel=1e-3)
+
+
+def test_learn_then_save_load_reproduces_deterministic_predict(multitask_env, tmp_path):
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs(learning_starts=30))
+    model.learn(60)
+    assert model._n_updates > 0
+    obs = multitask_env.reset()
+    actions, state = model.predict(obs, deterministic=True)
+    # Pendulum (column 0) has one action entry: the padded one is never planned
+    assert actions[0, 1] == 0 and state[0, :, 1].tolist() == [0.0] * 3
+    model.mpc = False
+    prior_actions, _ = model.predict(obs, deterministic=True)
+    assert prior_actions[0, 1] == 0
+    model.mpc = True
+    model.save(tmp_path / "multitask.zip")
+    loaded = TDMPC2.load(tmp_path / "multitask.zip")
+    assert loaded.multitask and loaded.task_gammas == model.task_gammas
+    loaded_actions, loaded_state = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(loaded_actions, actions)
+    np.testing.assert_array_equal(loaded_state, state)

@@ -2,7 +2,10 @@
 
 import warnings
 
+import gymnasium as gym
 from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_tdmpc.envs.multitask import TaskSpec
 
 DEFAULT_EPISODE_LENGTH = 1000
 
@@ -54,9 +57,30 @@ def is_gymnasium_mujoco(env: VecEnv | None) -> bool:
 
     :param env: the vectorized environment
     """
-    spec = _first_spec(env) if env is not None else None
+    return _is_mujoco_spec(_first_spec(env) if env is not None else None)
+
+
+def _is_mujoco_spec(spec: gym.envs.registration.EnvSpec | None) -> bool:
     entry_point = getattr(spec, "entry_point", None)
     return isinstance(entry_point, str) and entry_point.startswith("gymnasium.envs.mujoco")
+
+
+def task_discount(task: TaskSpec) -> float:
+    """
+    The "auto" discount of one task of a multitask env, as for a single-task env: the heuristic of
+    :func:`discount_from_episode_length` from the task's time limit (1000 with a warning when it has none), capped at
+    0.99 on Gymnasium's MuJoCo tasks.
+
+    :param task: the task (its env id and time limit)
+    """
+    length = task.episode_length
+    if not length:
+        warnings.warn(
+            f"TDMPC2: task {task.name} has no time limit (spec.max_episode_steps); using {DEFAULT_EPISODE_LENGTH} for "
+            "its discount. Pass gamma=<float> to set the discount of every task explicitly."
+        )
+        length = DEFAULT_EPISODE_LENGTH
+    return discount_from_episode_length(length, high=0.99 if _is_mujoco_spec(gym.spec(task.name)) else 0.995)
 
 
 def env_id(env: VecEnv | None) -> str | None:

@@ -16,7 +16,7 @@ from stable_baselines3.common.preprocessing import is_image_space, preprocess_ob
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
-from sb3_tdmpc.common.planner import MPPIConfig, Plan, plan
+from sb3_tdmpc.common.planner import MPPIConfig, Plan, PlanningModel, plan
 from sb3_tdmpc.common.precision import reuse_weight_casts
 
 # Non-image observation spaces the state encoder takes (Discrete/MultiDiscrete one-hot encoded, as in SB3).
@@ -104,6 +104,15 @@ def with_fused_step(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs:
     return {**optimizer_kwargs, "fused": True}
 
 
+class PlanningProblem(NamedTuple):
+    """What :func:`~sb3_tdmpc.common.planner.plan` gets for a batch of observations."""
+
+    model: PlanningModel  # the world model as the planner calls it (multitask: conditioned on each env's task)
+    z: th.Tensor  # latent state of each env, (n_envs, latent_dim)
+    action_mask: th.Tensor | None  # multitask: 1 on the action entries of each env's task, (n_envs, action_dim)
+    discount: th.Tensor | None  # multitask: the discount of each env's task, (n_envs,)
+
+
 class PriorAction(NamedTuple):
     """The policy's own action at a batch of observations, for acting without planning (``mpc=False``)."""
 
@@ -182,17 +191,27 @@ class PlanningPolicy(BasePolicy):
             generator = th.Generator(device=self.device)
             generator.manual_seed(0)
         with th.no_grad(), reuse_weight_casts():  # the weights are fixed during one planning call
-            z = self.world_model.encode(self.preprocess(obs))
+            problem = self.planning_problem(obs)
             return plan(
-                self.world_model,  # type: ignore[arg-type]
-                z,
+                problem.model,
+                problem.z,
                 warm_start_mean.to(self.device),
                 self.planner_config,
                 explore,
                 generator,
                 horizon=self.planning_horizon,
                 min_std=self.planning_min_std,
+                action_mask=problem.action_mask,
+                discount=problem.discount,
             )
+
+    def planning_problem(self, obs: PyTorchObs) -> PlanningProblem:
+        """
+        :param obs: batched observations as tensors on the policy's device
+        :return: the world model, the latent of every env, no action masks nor per-env discounts (single-task)
+        """
+        z = self.world_model.encode(self.preprocess(obs))
+        return PlanningProblem(self.world_model, z, None, None)  # type: ignore[arg-type]
 
     def prior_action(self, obs: PyTorchObs) -> PriorAction:
         """

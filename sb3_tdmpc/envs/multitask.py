@@ -116,6 +116,20 @@ class PaddedTaskEnv(gym.Wrapper):
         return self._padded(observation), reward, terminated, truncated, {**info, "task": self.task_name}
 
 
+def is_multitask_space(observation_space: spaces.Space | None) -> bool:
+    """
+    Whether the observations are those of :func:`make_multitask_vec_env`: a Dict of exactly a 1-D ``"observation"`` Box
+    and a ``"task"`` Discrete.
+    """
+    return (
+        isinstance(observation_space, spaces.Dict)
+        and set(observation_space.spaces) == {OBSERVATION_KEY, TASK_KEY}
+        and isinstance(observation_space[OBSERVATION_KEY], spaces.Box)
+        and len(observation_space[OBSERVATION_KEY].shape) == 1
+        and isinstance(observation_space[TASK_KEY], spaces.Discrete)
+    )
+
+
 def check_task_spaces(env: gym.Env, name: str) -> None:
     """A task of a multitask env needs a 1-D Box observation and a bounded 1-D Box action space."""
     obs_space, action_space = env.observation_space, env.action_space

@@ -15,13 +15,15 @@ from sb3_tdmpc.common.layers import set_matmul_dtype
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.policies import (
     PlanningPolicy,
+    PlanningProblem,
     PriorAction,
     check_observation_space,
     preprocess_entry,
     with_fused_step,
 )
 from sb3_tdmpc.common.precision import reuse_weight_casts
-from sb3_tdmpc.common.world_model import PolicySample, WorldModel
+from sb3_tdmpc.common.world_model import PolicySample, TaskConditionedModel, WorldModel
+from sb3_tdmpc.envs.multitask import OBSERVATION_KEY, TASK_KEY, is_multitask_space
 
 # enc_dim / mlp_dim / latent_dim / num_enc_layers / num_q of the published model sizes (millions of parameters).
 MODEL_SIZES: dict[int, dict[str, int]] = {
@@ -73,6 +75,8 @@ class PriorActor(nn.Module):
 
     def __init__(self, policy: "TDMPC2Policy", vec_normalize: VecNormalize | None = None):
         super().__init__()
+        if policy.multitask:
+            raise ValueError("PriorActor does not support multitask policies yet (the task embedding and action masks).")
         self.observation_space = policy.observation_space
         self.normalize_images = policy.normalize_images
         self.encoder = copy.deepcopy(policy.world_model.encoder)
@@ -118,6 +122,12 @@ class TDMPC2Policy(PlanningPolicy):
     prior, ``mpc=False``); the state it returns is the warm-start mean of every environment (n_envs, horizon,
     action_dim), reset to zeros where ``episode_start`` is true (:class:`~sb3_tdmpc.common.policies.PlanningPolicy`).
 
+    Multitask (``action_masks`` given, set by the algorithm): the observations are those of
+    :func:`~sb3_tdmpc.envs.make_multitask_vec_env`, ``{"observation": padded Box, "task": Discrete(n_tasks)}``; the
+    encoder reads the observation vector with the task's embedding, and the task index (the ``"task"`` entry as it is,
+    not one-hot encoded) conditions every network of the multitask :class:`WorldModel` and the planner's action masks
+    and discounts.
+
     :param observation_space: observation space (flat Box)
     :param action_space: bounded Box action space
     :param lr_schedule: learning rate schedule (the algorithm's ``learning_rate``)
@@ -138,6 +148,9 @@ class TDMPC2Policy(PlanningPolicy):
     :param enc_lr_scale: learning-rate multiplier of the encoder (set by the algorithm)
     :param precision: "float32" or "bfloat16", the dtype of the matrix products (resolved by the algorithm, see
         :mod:`~sb3_tdmpc.common.precision`)
+    :param action_masks: multitask: (n_tasks, action_dim) nested lists, 1.0 on each task's own action entries and 0.0
+        on its padding (set by the algorithm from the env's ``action_masks()``); None: a single-task policy
+    :param task_dim: size of the task embedding (multitask)
     :param planner_config: MPPI settings (an :class:`MPPIConfig` or its dict; the algorithm sets its own), saved with
         the policy so that ``policy.save()`` / ``TDMPC2Policy.load()`` plan alike
     :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
@@ -173,6 +186,8 @@ class TDMPC2Policy(PlanningPolicy):
         episodic: bool = False,
         enc_lr_scale: float = 0.3,
         precision: str = "float32",
+        action_masks: list[list[float]] | None = None,
+        task_dim: int = 96,
         planner_config: MPPIConfig | dict[str, Any] | None = None,
         num_channels: int = 32,
         normalize_images: bool = True,
@@ -209,6 +224,10 @@ class TDMPC2Policy(PlanningPolicy):
         self.episodic = episodic
         self.enc_lr_scale = enc_lr_scale
         self.num_channels = num_channels
+        self.action_masks = action_masks
+        self.task_dim = task_dim
+        if self.multitask:
+            self._check_multitask_spaces()
         self.pi_optimizer_kwargs = {"eps": 1e-5} if pi_optimizer_kwargs is None else pi_optimizer_kwargs
         self.planner_config = (
             MPPIConfig(**planner_config) if isinstance(planner_config, dict) else planner_config or MPPIConfig()
@@ -233,6 +252,8 @@ class TDMPC2Policy(PlanningPolicy):
             log_std_min=self.log_std_min,
             log_std_max=self.log_std_max,
             precision=precision,
+            action_masks=None if self.action_masks is None else th.tensor(self.action_masks, dtype=th.float32),
+            task_dim=self.task_dim,
         )
         learning_rate = lr_schedule(1)
         model = self.world_model
@@ -254,9 +275,67 @@ class TDMPC2Policy(PlanningPolicy):
             **with_fused_step(self.optimizer_class, self.pi_optimizer_kwargs),
         )
 
+    @property
+    def multitask(self) -> bool:
+        """Whether the world model is conditioned on the task of each observation."""
+        return self.action_masks is not None
+
+    def _check_multitask_spaces(self) -> None:
+        """A multitask policy needs the observations of make_multitask_vec_env and one action mask per task."""
+        space = self.observation_space
+        if not is_multitask_space(space):
+            raise ValueError(
+                f"A multitask {self.algorithm_name} policy needs Dict observations {{'{OBSERVATION_KEY}': 1-D Box, "
+                f"'{TASK_KEY}': Discrete(n_tasks)}} (sb3_tdmpc.envs.make_multitask_vec_env), got {space}."
+            )
+        masks_shape = np.shape(self.action_masks)
+        expected = (int(space[TASK_KEY].n), int(np.prod(self.action_space.shape)))  # type: ignore[arg-type]
+        if masks_shape != expected:
+            raise ValueError(f"action_masks has shape {masks_shape}, expected (n_tasks, action_dim) = {expected}.")
+
     def make_encoder(self) -> StateEncoder | PixelEncoder:
-        """The observation-space-specific part of the encoder (vectors and dicts of vectors)."""
+        """
+        The observation-space-specific part of the encoder (vectors and dicts of vectors); multitask: the observation
+        vector with the task embedding concatenated.
+        """
+        if self.multitask:
+            obs_dim = self.observation_space[OBSERVATION_KEY].shape[0]  # type: ignore[index]
+            with_embedding = spaces.Box(-np.inf, np.inf, shape=(obs_dim + self.task_dim,), dtype=np.float32)
+            return StateEncoder(with_embedding, self.enc_dim, self.num_enc_layers)
         return StateEncoder(self.observation_space, self.enc_dim, self.num_enc_layers)  # type: ignore[arg-type]
+
+    def preprocess_with_task(self, obs: PyTorchObs, leading_dims: int = 1) -> tuple[PyTorchObs, th.Tensor | None]:
+        """
+        The encoder's input and the task index of each observation.
+
+        :param obs: observations with ``leading_dims`` leading dimensions (see :meth:`preprocess`)
+        :param leading_dims: 1 for a batch (n_envs, ...), 2 for the replay windows (H + 1, B, ...)
+        :return: single-task: the preprocessed observations and None; multitask: the observation vectors
+            (*leading, obs_dim) and the task indices (*leading,), long (the Discrete entry itself, not its one-hot)
+        """
+        if not self.multitask:
+            return self.preprocess(obs, leading_dims), None
+        assert isinstance(obs, dict)
+        observation_space: spaces.Dict = self.observation_space  # type: ignore[assignment]
+        observation_entry = observation_space[OBSERVATION_KEY]
+        observation = preprocess_entry(obs[OBSERVATION_KEY], observation_entry, leading_dims, self.normalize_images)
+        task_start = int(observation_space[TASK_KEY].start)  # type: ignore[attr-defined]
+        task = obs[TASK_KEY].long().reshape(observation.shape[:leading_dims]) - task_start
+        return observation, task
+
+    def planning_problem(self, obs: PyTorchObs) -> PlanningProblem:
+        """
+        :param obs: batched observations as tensors on the policy's device
+        :return: the world model and the latent of every env; multitask: the model conditioned on each env's task,
+            with the task's action mask and discount (``planner_config.task_discounts``, else ``discount``)
+        """
+        observation, task = self.preprocess_with_task(obs)
+        z = self.world_model.encode(observation, task)
+        if task is None:
+            return PlanningProblem(self.world_model, z, None, None)  # type: ignore[arg-type]
+        task_discounts = self.planner_config.task_discounts
+        discount = None if task_discounts is None else th.tensor(task_discounts, device=z.device)[task]
+        return PlanningProblem(TaskConditionedModel(self.world_model, task), z, self.world_model.action_masks[task], discount)
 
     def act_with_prior(self, obs: PyTorchObs) -> PolicySample:
         """
@@ -267,7 +346,8 @@ class TDMPC2Policy(PlanningPolicy):
             Gaussian mean); actions in [-1, 1]
         """
         with th.no_grad(), reuse_weight_casts():
-            return self.world_model.pi(self.world_model.encode(self.preprocess(obs)))
+            observation, task = self.preprocess_with_task(obs)
+            return self.world_model.pi(self.world_model.encode(observation, task), task=task)
 
     def prior_action(self, obs: PyTorchObs) -> PriorAction:
         """

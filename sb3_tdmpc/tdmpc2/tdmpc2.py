@@ -12,10 +12,17 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_tdmpc.common.base import TDMPCBase, base_arguments
 from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
-from sb3_tdmpc.common.env_util import can_terminate, discount_from_episode_length, episode_length, is_gymnasium_mujoco
+from sb3_tdmpc.common.env_util import (
+    can_terminate,
+    discount_from_episode_length,
+    episode_length,
+    is_gymnasium_mujoco,
+    task_discount,
+)
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.common.prioritized import importance_weights
+from sb3_tdmpc.envs.multitask import TASK_KEY, is_multitask_space
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 
@@ -49,7 +56,9 @@ class TDMPC2(TDMPCBase):
     :param batch_size: sub-trajectories per update
     :param tau: Polyak coefficient of the target Q heads, also the EMA rate of the Q scale
     :param gamma: discount; "auto" = ``clip((T/5 - 1) / (T/5), 0.95, 0.995)`` from the episode length T, capped at 0.99
-        on Gymnasium's MuJoCo tasks (as the official code)
+        on Gymnasium's MuJoCo tasks (as the official code). Multitask: "auto" gives each task its own discount from
+        its own episode length (``task_gammas``, which the TD targets and the planner use), a number applies to every
+        task
     :param train_freq: update the model every ``train_freq`` steps (or ``(n, "episode")``)
     :param gradient_steps: updates per rollout (-1: as many as env steps collected)
     :param horizon: planning horizon and length of the training sub-trajectories (fixed once the model is built: the
@@ -65,6 +74,12 @@ class TDMPC2(TDMPCBase):
     :param grad_clip_norm: max gradient norm of both updates
     :param episodic: learn a termination head and cut planned returns at predicted terminations;
         "auto" = True unless the env id is known to end only by time limit (DMControl, Meta-World, Pendulum...)
+    :param multitask: TD-MPC2's multitask model (a task embedding conditions every network; planning and the policy
+        prior leave each task's padded action entries at 0; one discount per task): "auto" = True when the
+        observations are those of :func:`~sb3_tdmpc.envs.make_multitask_vec_env` (a Dict of exactly an
+        ``"observation"`` Box and a ``"task"`` Discrete), whose ``action_masks()`` and ``tasks`` give the masks and the
+        episode lengths; False: one model that sees the task one-hot encoded. The embedding size is
+        ``policy_kwargs["task_dim"]`` (default 96)
     :param iterations: MPPI iterations; "auto" = 6, plus 2 when the action dimension is at least 20
     :param num_samples: action sequences per MPPI iteration
     :param num_elites: elite sequences that refit the MPPI distribution
@@ -99,7 +114,7 @@ class TDMPC2(TDMPCBase):
     :param optimize_memory_usage: not supported by the sequence replay buffers (must be False); kept for SB3's signature
     :param policy_kwargs: architecture: ``model_size`` (1, 5, 19, 48, 317) and overrides
         (``latent_dim``, ``mlp_dim``, ``enc_dim``, ``num_enc_layers``, ``num_q``, ``dropout``, ``simnorm_dim``,
-        ``num_bins``, ``vmin``, ``vmax``)
+        ``num_bins``, ``vmin``, ``vmax``; multitask: ``task_dim``)
     :param stats_window_size: window size of the rollout logging
     :param tensorboard_log: log location for tensorboard (None: no logging)
     :param verbose: 0 no output, 1 info, 2 debug
@@ -114,7 +129,7 @@ class TDMPC2(TDMPCBase):
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: TDMPC2Policy
-    AUTO_SETTINGS: ClassVar[tuple[str, ...]] = ("learning_starts", "gamma", "rho", "episodic", "iterations")
+    AUTO_SETTINGS: ClassVar[tuple[str, ...]] = ("learning_starts", "gamma", "rho", "episodic", "iterations", "multitask")
 
     def __init__(
         self,
@@ -138,6 +153,7 @@ class TDMPC2(TDMPCBase):
         enc_lr_scale: float = 0.3,
         grad_clip_norm: float = 20.0,
         episodic: bool | str = "auto",
+        multitask: bool | str = "auto",
         iterations: int | str = "auto",
         num_samples: int = 512,
         num_elites: int = 64,
@@ -172,9 +188,14 @@ class TDMPC2(TDMPCBase):
         self.rho_setting = rho
         self.episodic_setting = episodic
         self.iterations_setting = iterations
+        self.multitask_setting = multitask
         self.rho = 0.5
         self.episodic = False
         self.iterations = 6
+        self.multitask = False
+        # Multitask: the env's action masks (n_tasks, action_dim) and the discount of each task.
+        self.action_masks: list[list[float]] | None = None
+        self.task_gammas: list[float] | None = None
         self.consistency_coef = consistency_coef
         self.reward_coef = reward_coef
         self.value_coef = value_coef
@@ -200,6 +221,13 @@ class TDMPC2(TDMPCBase):
         super()._check_settings()
         if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
             raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
+        if not (self.multitask_setting == "auto" or isinstance(self.multitask_setting, bool | np.bool_)):
+            raise ValueError(f"multitask={self.multitask_setting!r}: use 'auto', True or False.")
+        if self.multitask_setting != "auto" and self.multitask_setting and not is_multitask_space(self.observation_space):
+            raise ValueError(
+                f"multitask=True needs the observations of sb3_tdmpc.envs.make_multitask_vec_env, a Dict of exactly "
+                f"an 'observation' Box and a 'task' Discrete; got {self.observation_space}."
+            )
 
     def _resolve_settings(self) -> None:
         """
@@ -232,6 +260,33 @@ class TDMPC2(TDMPCBase):
             self.iterations = 6 + 2 * (action_dim >= 20)
         else:
             self.iterations = int(self.iterations_setting)
+        self._resolve_multitask()
+
+    def _resolve_multitask(self) -> None:
+        """
+        Multitask mode and, from the env's tasks, the action masks and the discount of each task (without an env, the
+        loaded ones are kept).
+        """
+        if self.multitask_setting == "auto":
+            self.multitask = is_multitask_space(self.observation_space)
+        else:
+            self.multitask = bool(self.multitask_setting)
+        if not self.multitask:
+            self.action_masks, self.task_gammas = None, None
+            return
+        if self.env is not None:
+            if not (hasattr(self.env, "action_masks") and hasattr(self.env, "tasks")):
+                raise ValueError(
+                    "multitask needs the env's action_masks() and tasks: build the env with "
+                    "sb3_tdmpc.envs.make_multitask_vec_env (VecNormalize and other VecEnv wrappers around it are fine)."
+                )
+            self.action_masks = np.asarray(self.env.action_masks(), dtype=np.float32).tolist()
+            if self.gamma_setting == "auto":
+                self.task_gammas = [task_discount(task) for task in self.env.tasks]
+        if self.gamma_setting != "auto":
+            self.task_gammas = [float(self.gamma_setting)] * int(self.observation_space[TASK_KEY].n)  # type: ignore[index]
+        if self.action_masks is None or self.task_gammas is None:
+            raise ValueError("A multitask model needs its env (make_multitask_vec_env) to read the tasks from.")
 
     def planner_config(self) -> MPPIConfig:
         """The planner settings of this model."""
@@ -247,14 +302,20 @@ class TDMPC2(TDMPCBase):
             discount=self.gamma,
             episodic=self.episodic,
             planner=self.planner,
+            task_discounts=None if self.task_gammas is None else tuple(self.task_gammas),
         )
 
     def _derived_policy_kwargs(self) -> dict[str, Any]:
         return dict(
-            episodic=self.episodic, enc_lr_scale=self.enc_lr_scale, precision=resolve_precision(self.precision, self.device)
+            episodic=self.episodic,
+            enc_lr_scale=self.enc_lr_scale,
+            precision=resolve_precision(self.precision, self.device),
+            action_masks=self.action_masks,
         )
 
     def _setup_model(self) -> None:
+        if "multitask_setting" not in self.__dict__:  # a model saved before the multitask setting existed
+            self.multitask_setting, self.multitask, self.action_masks, self.task_gammas = False, False, None, None
         super()._setup_model()
         if self.compile:
             self.policy.world_model.compile()
@@ -269,31 +330,37 @@ class TDMPC2(TDMPCBase):
         priority becomes its value error ``sum_t rho^t mean_heads |Q(z_t, a_t) - td_target_t|``.
         """
         model = self.policy.world_model
-        obs = self.policy.preprocess(batch.observations, leading_dims=2)
+        obs, task_indices = self.policy.preprocess_with_task(batch.observations, leading_dims=2)
         actions, rewards, terminations = batch.actions.float(), batch.rewards.float(), batch.terminations.float()
         weights = importance_weights(batch)  # (B, 1), None when sampled uniformly
         horizon = actions.shape[0]
         rho_weights = self.rho ** th.arange(horizon + 1, device=self.device, dtype=th.float32)
+        # Multitask: a window lies in one env column, so in one task: that of its first step, (B,).
+        task = None if task_indices is None else task_indices[0]
+        gamma: th.Tensor | float = self.gamma
+        if task is not None:
+            gamma = th.tensor(self.task_gammas, device=self.device)[task].unsqueeze(-1)  # (B, 1)
 
         with th.no_grad():
             next_obs = {k: v[1:] for k, v in obs.items()} if isinstance(obs, dict) else obs[1:]
-            next_z = model.encode(next_obs)
-            next_action = model.pi(next_z).action
-            td_target = rewards + self.gamma * (1 - terminations) * model.Q(next_z, next_action, "min", target=True)
+            next_z = model.encode(next_obs, task)
+            next_action = model.pi(next_z, task=task).action
+            next_q = model.Q(next_z, next_action, "min", target=True, task=task)
+            td_target = rewards + gamma * (1 - terminations) * next_q
 
         first_obs = {k: v[0] for k, v in obs.items()} if isinstance(obs, dict) else obs[0]
-        z = model.encode(first_obs)
+        z = model.encode(first_obs, task)
         latents = [z]
         consistency_loss = th.zeros((), device=self.device)
         for t in range(horizon):
-            z = model.next(z, actions[t])
+            z = model.next(z, actions[t], task)
             consistency_loss = consistency_loss + rho_weights[t] * weighted_mse(z, next_z[t], weights)
             latents.append(z)
         zs = th.stack(latents)  # (H+1, B, latent)
 
         num_bins, vmin, vmax = model.num_bins, model.vmin, model.vmax
-        reward_ce = soft_ce(model.reward(zs[:-1], actions), rewards, num_bins, vmin, vmax)  # (H, B, 1)
-        value_logits = model.Q(zs[:-1], actions, "all")  # (num_q, H, B, num_bins)
+        reward_ce = soft_ce(model.reward(zs[:-1], actions, task), rewards, num_bins, vmin, vmax)  # (H, B, 1)
+        value_logits = model.Q(zs[:-1], actions, "all", task=task)  # (num_q, H, B, num_bins)
         value_ce = soft_ce(value_logits, td_target.unsqueeze(0), num_bins, vmin, vmax)
         if weights is not None:
             reward_ce, value_ce = reward_ce * weights, value_ce * weights
@@ -308,7 +375,7 @@ class TDMPC2(TDMPCBase):
             + self.value_coef * losses["value_loss"]
         )
         if self.episodic:
-            termination_logits = model.termination(zs[1:])
+            termination_logits = model.termination(zs[1:], task)
             losses["termination_loss"] = F.binary_cross_entropy_with_logits(termination_logits, terminations, weight=weights)
             total_loss = total_loss + self.termination_coef * losses["termination_loss"]
         losses["total_loss"] = total_loss
@@ -322,18 +389,23 @@ class TDMPC2(TDMPCBase):
             value_errors = (q_values - td_target).abs().mean(dim=0)  # (H, B, 1)
             self.replay_buffer.update_priorities(batch.indices, (rho_weights[:-1, None, None] * value_errors).sum(dim=0))
 
-        policy_metrics = self._update_policy_prior(zs.detach(), batch, rho_weights)
+        policy_metrics = self._update_policy_prior(zs.detach(), batch, rho_weights, task)
         model.soft_update_target_q(self.tau)
         return {**{k: v.detach() for k, v in losses.items()}, "grad_norm": grad_norm.detach(), **policy_metrics}
 
-    def _update_policy_prior(self, zs: th.Tensor, batch: Any, rho_weights: th.Tensor) -> dict[str, th.Tensor]:
+    def _update_policy_prior(
+        self, zs: th.Tensor, batch: Any, rho_weights: th.Tensor, task: th.Tensor | None = None
+    ) -> dict[str, th.Tensor]:
         """
         Maximise ``Q_avg(z, pi(z)) / S + entropy_coef * scaled_entropy`` over the detached latents (Q parameters
-        detached), plus the TD-M(PC)^2 constraint ``-beta * log N(pi_sample; planner mean, planner std)``.
+        detached), plus the TD-M(PC)^2 constraint ``-beta * log N(pi_sample; planner mean, planner std)``. Multitask:
+        with the task (B,) of each window; the entropy is the masked one scaled by the task's action dimension, and the
+        task embedding is trained by the world-model loss only (the pi optimizer does not hold it, and the world-model
+        update clears its gradient before its own backward pass).
         """
         model = self.policy.world_model
-        sample = model.pi(zs)
-        q_value = model.Q(zs, sample.action, "avg", detach=True)  # (H+1, B, 1)
+        sample = model.pi(zs, task=task)
+        q_value = model.Q(zs, sample.action, "avg", detach=True, task=task)  # (H+1, B, 1)
         model.update_q_scale(q_value[0], self.tau)
         q_scale = model.q_scale.clamp(min=1.0)
         objective = self.entropy_coef * sample.scaled_entropy + q_value / q_scale
@@ -359,4 +431,4 @@ class TDMPC2(TDMPCBase):
         return metrics
 
     def _architecture_settings(self) -> str:
-        return f" and by episodic (termination head: {self.episodic})"
+        return f", by episodic (termination head: {self.episodic}) and by multitask (task embedding: {self.multitask})"
