@@ -247,23 +247,49 @@ def task_windows(task: int, horizon: int = 3, batch_size: int = 8, seed: int = 0
     )
 
 
+def updater(model: TDMPC2):
+    """A function doing one update of ``model`` from its present state (parameters and optimizers) on a batch."""
+    policy = model.policy
+    states = copy.deepcopy((policy.state_dict(), policy.optimizer.state_dict(), policy.pi_optimizer.state_dict()))
+
+    def update(batch: DictSequenceReplayBufferSamples) -> dict[str, float]:
+        policy_state, optimizer_state, pi_optimizer_state = copy.deepcopy(states)
+        policy.load_state_dict(policy_state)
+        policy.optimizer.load_state_dict(optimizer_state)
+        policy.pi_optimizer.load_state_dict(pi_optimizer_state)
+        th.manual_seed(0)
+        return {name: value.item() for name, value in model._update(batch).items()}
+
+    return update
+
+
 def test_td_targets_use_the_discount_of_the_window_s_task(multitask_env):
     model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs())
     world_model = model.policy.world_model
     with th.no_grad():  # nonzero target values, and predictions whose cross-entropy depends on the target
         world_model.target_q.output_linear.weight.normal_()
         world_model.q_ensemble.output_linear.weight.normal_()
-    policy_state = copy.deepcopy(model.policy.state_dict())
+    update = updater(model)
 
     def value_loss(task_gammas: list[float]) -> float:
-        model.policy.load_state_dict(policy_state)
         model.task_gammas = task_gammas
-        th.manual_seed(0)
-        return model._update(task_windows(task=1))["value_loss"].item()
+        return update(task_windows(task=1))["value_loss"]
 
     reference = value_loss([0.975, 0.95])
     assert value_loss([0.5, 0.95]) == reference  # task 0's discount does not enter task 1's windows
     assert value_loss([0.975, 0.5]) != pytest.approx(reference, rel=1e-3)
+
+
+def test_the_task_of_a_window_is_that_of_its_first_step(multitask_env):
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs())
+    update = updater(model)
+    reference = update(task_windows(task=1))
+    later_steps_relabelled = task_windows(task=1)
+    later_steps_relabelled.observations["task"][1:] = 0
+    assert update(later_steps_relabelled) == reference
+    first_step_relabelled = task_windows(task=1)
+    first_step_relabelled.observations["task"][0] = 0
+    assert update(first_step_relabelled)["consistency_loss"] != pytest.approx(reference["consistency_loss"], rel=1e-4)
 
 
 def test_learn_then_save_load_reproduces_deterministic_predict(multitask_env, tmp_path):
