@@ -310,3 +310,25 @@ def test_learn_then_save_load_reproduces_deterministic_predict(multitask_env, tm
     loaded_actions, loaded_state = loaded.predict(obs, deterministic=True)
     np.testing.assert_array_equal(loaded_actions, actions)
     np.testing.assert_array_equal(loaded_state, state)
+
+
+def test_prior_actor_of_a_multitask_policy_equals_predict_without_planning(multitask_env, tmp_path):
+    from sb3_tdmpc.export import export_torchscript
+
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs())
+    th.manual_seed(0)
+    for parameter in model.policy.world_model.parameters():  # far from the initialisation: embeddings of norm > 1
+        parameter.data.normal_(0, 0.3)
+    assert th.all(model.policy.world_model.task_embedding.weight.norm(dim=-1) > 1)
+    actor = model.policy.make_actor()
+    export_torchscript(model, tmp_path / "actor.pt")
+    traced = th.jit.load(str(tmp_path / "actor.pt"))
+    obs = {
+        "observation": np.random.default_rng(0).normal(size=(4, 10)).astype(np.float32),
+        "task": np.array([0, 1, 1, 0]),
+    }
+    expected = model.policy.predict(obs, deterministic=True, mpc=False)[0]
+    assert np.all(expected[[0, 3], 1] == 0) and np.all(expected[[1, 2], 1] != 0)
+    actions = actor({key: th.as_tensor(value) for key, value in obs.items()}).numpy()
+    np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(traced({key: th.as_tensor(value) for key, value in obs.items()}).numpy(), expected, atol=1e-5)

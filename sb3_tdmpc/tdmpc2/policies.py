@@ -68,6 +68,11 @@ class PriorActor(nn.Module):
     always computes in float32, whatever the model's ``precision``. In a trace (``torch.jit.trace``, ONNX export) the
     plain PyTorch ops replace the CPU fast paths of Mish and SimNorm (same values within float rounding).
 
+    Multitask policies: the observation is the dict of :func:`~sb3_tdmpc.envs.make_multitask_vec_env` (``"task"`` the
+    task index); the actor holds the task embeddings as the world model's lookups leave them (each row renormalised
+    to norm at most 1), so it looks them up without the in-place renormalisation, and the action masks (padded
+    entries at the middle of their bounds, 0 for the multitask env's [-1, 1]).
+
     :param policy: the trained policy
     :param vec_normalize: the VecNormalize the model was trained with (its observation statistics at this time are
         copied into the module), or None when the observations were not normalised
@@ -75,14 +80,21 @@ class PriorActor(nn.Module):
 
     def __init__(self, policy: "TDMPC2Policy", vec_normalize: VecNormalize | None = None):
         super().__init__()
-        if policy.multitask:
-            raise ValueError("PriorActor does not support multitask policies yet (the task embedding and action masks).")
         self.observation_space = policy.observation_space
         self.normalize_images = policy.normalize_images
         self.encoder = copy.deepcopy(policy.world_model.encoder)
         self.policy_prior = copy.deepcopy(policy.world_model.policy_prior)
         for network in (self.encoder, self.policy_prior):
             set_matmul_dtype(network, th.float32)
+        self.register_buffer("task_embeddings", None)  # single-task
+        if policy.multitask:
+            embedding = policy.world_model.task_embedding
+            assert embedding is not None and embedding.max_norm is not None
+            rows = embedding.weight.detach().clone()
+            th.embedding_renorm_(rows, th.arange(rows.shape[0]), embedding.max_norm, embedding.norm_type)
+            self.task_embeddings = rows
+            self.register_buffer("action_masks", policy.world_model.action_masks.clone())
+            self.task_start = int(policy.observation_space[TASK_KEY].start)  # type: ignore[index]
         self.obs_normalizations = nn.ModuleDict()
         if vec_normalize is not None and vec_normalize.norm_obs:
             statistics = vec_normalize.obs_rms if isinstance(vec_normalize.obs_rms, dict) else {"obs": vec_normalize.obs_rms}
@@ -107,12 +119,21 @@ class PriorActor(nn.Module):
         :param observation: a batch of observations (batch, *obs_shape), or a dict of them for Dict spaces
         :return: actions in the Box bounds (batch, *action_shape), float32
         """
-        if isinstance(observation, dict):
-            obs: PyTorchObs = {key: self._preprocess(value, key) for key, value in observation.items()}
+        if self.task_embeddings is not None:
+            assert isinstance(observation, dict)
+            task = observation[TASK_KEY].long().reshape(-1) - self.task_start
+            embedding = self.task_embeddings[task]
+            z = self.encoder(th.cat([self._preprocess(observation[OBSERVATION_KEY], OBSERVATION_KEY), embedding], -1))
+            gaussian_mean, _ = self.policy_prior(th.cat([z, embedding], -1)).chunk(2, dim=-1)
+            mean = th.tanh(gaussian_mean) * self.action_masks[task]
         else:
-            obs = self._preprocess(observation, "obs")
-        gaussian_mean, _ = self.policy_prior(self.encoder(obs)).chunk(2, dim=-1)
-        action = self.action_low + 0.5 * (th.tanh(gaussian_mean) + 1) * (self.action_high - self.action_low)
+            if isinstance(observation, dict):
+                obs: PyTorchObs = {key: self._preprocess(value, key) for key, value in observation.items()}
+            else:
+                obs = self._preprocess(observation, "obs")
+            gaussian_mean, _ = self.policy_prior(self.encoder(obs)).chunk(2, dim=-1)
+            mean = th.tanh(gaussian_mean)
+        action = self.action_low + 0.5 * (mean + 1) * (self.action_high - self.action_low)
         return action.unflatten(-1, self.action_shape)
 
 
