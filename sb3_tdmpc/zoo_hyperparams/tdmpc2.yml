@@ -143,8 +143,10 @@ FetchPush-v4:
   monitor_kwargs: "dict(info_keywords=('is_success',))"
 
 # === Task groups (sb3_tdmpc.envs.MULTITASK_GROUPS: one VecEnv, n_envs columns per task) ===
-# The task index reaches the model as the Discrete "task" key of a Dict observation (one-hot encoded by
-# MultiInputPolicy); budgets are totals over the tasks. Use an --eval-episodes multiple of the number of tasks.
+# The task index reaches the model as the Discrete "task" key of a Dict observation, from which TDMPC2 builds
+# TD-MPC2's multitask model (multitask="auto": task embedding, action masks, per-task discounts; multitask: False
+# gives one model that sees the task one-hot); budgets are totals over the tasks. Use an --eval-episodes multiple of
+# the number of tasks.
 
 mt/dmc-cartpole-v0: &mt-defaults
   n_timesteps: !!float 1e6
