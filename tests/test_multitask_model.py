@@ -6,13 +6,16 @@ import math
 import numpy as np
 import pytest
 import torch as th
+import torch.nn.functional as F
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.buffers import DictSequenceReplayBufferSamples
+from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan, rollout_return
 from sb3_tdmpc.common.world_model import TaskConditionedModel, WorldModel
 from sb3_tdmpc.envs import make_multitask_vec_env
 from tests.conftest import small_kwargs
+from tests.test_math import BINS, reference_q_head
 
 TASKS = ["Pendulum-v1", "Reacher-v5"]
 # Three tasks of 1, 2 and 3 action entries out of 3.
@@ -332,3 +335,52 @@ def test_prior_actor_of_a_multitask_policy_equals_predict_without_planning(multi
     actions = actor({key: th.as_tensor(value) for key, value in obs.items()}).numpy()
     np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-5)
     np.testing.assert_allclose(traced({key: th.as_tensor(value) for key, value in obs.items()}).numpy(), expected, atol=1e-5)
+
+
+def test_update_losses_match_the_official_multitask_loop(multitask_env):
+    """
+    The batched multitask update computes the losses of the official multitask update written step by step: the task
+    embedding concatenated to the input of every network, the TD targets discounted with each window's task discount.
+    """
+    policy_kwargs = dict(model_size=1, latent_dim=16, mlp_dim=32, enc_dim=32, num_q=3, dropout=0.0, task_dim=8)
+    model = TDMPC2("MultiInputPolicy", multitask_env, seed=0, **small_kwargs(policy_kwargs=policy_kwargs))
+    world_model = model.policy.world_model
+    th.manual_seed(0)
+    for parameter in world_model.parameters():
+        parameter.data.normal_(0, 0.3)
+    world_model.target_q.load_state_dict(world_model.q_ensemble.state_dict())
+    H, B = 3, 6
+    task = th.tensor([0, 1, 1, 0, 1, 0])
+    batch = task_windows(task=0, horizon=H, batch_size=B)
+    batch.observations["task"][:] = task[None, :, None]
+    with th.no_grad():
+        world_model.task_embedding(th.arange(2))  # renormalises the rows (norm <= 1) as the update's lookups do
+    embedding = world_model.task_embedding.weight.detach()[task]  # (B, task_dim)
+    model.task_gammas = [0.9, 0.5]  # far apart, so that a wrong task's discount shows
+    gamma = th.tensor([0.9, 0.5])[task][:, None]
+    rho = model.rho
+    th.manual_seed(5)
+    with th.no_grad():
+        observations = batch.observations["observation"]
+        next_z = world_model.encoder(th.cat([observations[1:], embedding.expand(H, B, 8)], -1))
+        pi_next = world_model.pi(next_z, task=task).action
+        members = th.randperm(world_model.num_q)[:2]
+        q_input = th.cat([next_z, embedding.expand(H, B, 8), pi_next], -1).view(-1, 16 + 8 + 2)
+        q_next = two_hot_inv(world_model.target_q(q_input, members), BINS)
+        td_target = batch.rewards + gamma * q_next.view(2, H, B, 1).min(0).values
+        z = world_model.encoder(th.cat([observations[0], embedding], -1))
+        consistency, reward_loss, value_loss = 0.0, 0.0, 0.0
+        for t in range(H):
+            zea = th.cat([z, embedding, batch.actions[t]], -1)
+            reward_loss += rho**t * soft_ce(world_model.reward_head(zea), batch.rewards[t], 101, -10, 10).mean()
+            for head in range(world_model.num_q):
+                logits = reference_q_head(world_model.q_ensemble, head, zea)
+                value_loss += rho**t * soft_ce(logits, td_target[t], 101, -10, 10).mean()
+            z = world_model.dynamics(zea)
+            consistency += rho**t * F.mse_loss(z, next_z[t])
+    th.manual_seed(5)
+    model.policy.set_training_mode(True)
+    logged = model._update(batch)
+    assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
+    assert logged["reward_loss"].item() == pytest.approx(reward_loss.item() / H, rel=1e-4)
+    assert logged["value_loss"].item() == pytest.approx(value_loss.item() / (H * world_model.num_q), rel=1e-4)
