@@ -3,10 +3,12 @@
 import copy
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 import torch.nn.functional as F
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.buffers import DictSequenceReplayBufferSamples
@@ -384,3 +386,24 @@ def test_update_losses_match_the_official_multitask_loop(multitask_env):
     assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
     assert logged["reward_loss"].item() == pytest.approx(reward_loss.item() / H, rel=1e-4)
     assert logged["value_loss"].item() == pytest.approx(value_loss.item() / (H * world_model.num_q), rel=1e-4)
+
+
+class TaskDictEnv(gym.Env):
+    """The observations of a multitask env, without a MultitaskVecEnv's tasks and action masks."""
+
+    observation_space = gym.spaces.Dict({"observation": gym.spaces.Box(-1, 1, (3,)), "task": gym.spaces.Discrete(2)})
+    action_space = gym.spaces.Box(-1, 1, (1,))
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_multitask_needs_the_tasks_of_a_multitask_vec_env():
+    with pytest.raises(ValueError, match="or pass multitask=False"):
+        TDMPC2("MultiInputPolicy", DummyVecEnv([TaskDictEnv]), gamma=0.9, **small_kwargs())
+    one_hot = TDMPC2("MultiInputPolicy", DummyVecEnv([TaskDictEnv]), gamma=0.9, multitask=False, **small_kwargs())
+    assert not one_hot.multitask and one_hot.policy.world_model.task_embedding is None

@@ -278,7 +278,8 @@ class TDMPC2(TDMPCBase):
             if not (hasattr(self.env, "action_masks") and hasattr(self.env, "tasks")):
                 raise ValueError(
                     "multitask needs the env's action_masks() and tasks: build the env with "
-                    "sb3_tdmpc.envs.make_multitask_vec_env (VecNormalize and other VecEnv wrappers around it are fine)."
+                    "sb3_tdmpc.envs.make_multitask_vec_env (VecNormalize and other VecEnv wrappers around it are fine), "
+                    "or pass multitask=False for one model that sees the task one-hot encoded."
                 )
             self.action_masks = np.asarray(self.env.action_masks(), dtype=np.float32).tolist()
             if self.gamma_setting == "auto":
