@@ -1,6 +1,6 @@
 """
-The benchmarks run end to end: the prepared GPU check (as a CPU dry run, so it works the day a GPU is lent) and the
-planner-vs-prior evaluation.
+The benchmarks run end to end: the prepared GPU check (as a CPU dry run, so it works the day a GPU is lent), the
+planner-vs-prior evaluation and the multitask benchmark.
 """
 
 import collections
@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from stable_baselines3.common.env_util import make_vec_env
@@ -77,3 +78,23 @@ def test_planner_vs_prior_evaluates_every_checkpoint_both_ways(tmp_path):
         env = make_vec_env("Pendulum-v1", seed=3)
         returns, _ = evaluate_policy(final, env, n_eval_episodes=1, deterministic=True, return_episode_rewards=True)
         assert rows[-1][f"{label}_mean"] == pytest.approx(returns[0], rel=1e-5)
+
+
+def test_multitask_benchmark_reports_every_task_of_both_kinds_of_runs(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("multitask_benchmark", ROOT / "benchmarks" / "multitask.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    # a tiny model and planner instead of the published size-1 settings
+    monkeypatch.setattr(benchmark, "model_settings", lambda args, seed: {**small_kwargs(learning_starts=20), "seed": seed})
+    output = tmp_path / "multitask.json"
+    budget = ["--steps-per-task", "40", "--eval-freq", "20", "--eval-episodes", "1"]
+    benchmark.main([*budget, "--single-task-envs", "Reacher-v5", "-f", str(tmp_path / "logs"), "--output", str(output)])
+    result = json.loads(output.read_text())
+    pendulum, reacher = result["runs"]["Pendulum-v1"], result["runs"]["Reacher-v5"]
+    assert list(pendulum["multitask"][0]) == list(reacher["multitask"][0]) == ["20", "40"]  # steps of each task
+    assert pendulum["single-task"] == [] and list(reacher["single-task"][0]) == ["20", "40"]
+    with np.load(tmp_path / "logs" / "multitask_seed0" / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [40, 80]  # transitions of both columns
+        last = log["results"][-1][log["episode_tasks"][-1] == 1]  # Reacher's episode of the last evaluation
+    assert reacher["multitask"][0]["40"] == pytest.approx(float(last.mean()))
+    assert len(result["train_seconds"]["multitask"]) == 1 and len(result["train_seconds"]["single-task"]) == 1
