@@ -196,6 +196,63 @@ def test_returns_are_discounted_with_each_env_s_discount():
     th.testing.assert_close(single, th.full((2, 4, 1), 1 + 0.99 + 0.99**2))
 
 
+class AlwaysTerminatingModel(ConstantRewardModel):
+    """Reward 1 at every step, and every predicted state terminal."""
+
+    def termination(self, z):
+        return th.full((*z.shape[:-1], 1), 5.0)
+
+
+def test_only_the_episodic_tasks_plans_stop_at_predicted_terminations():
+    config = MPPIConfig(discount=0.5, episodic=True)
+    actions = th.zeros(3, 2, 4, 3)  # (H, n_envs, k, A)
+    episodic = th.tensor([True, False]).view(2, 1, 1)
+    value, alive, _ = rollout_return(AlwaysTerminatingModel(), th.zeros(2, 1, 4), actions, config, episodic=episodic)
+    # env 0 terminates after its first step (reward 1, then nothing); env 1 collects 1 + 0.5 + 0.25
+    th.testing.assert_close(value[:, 0, 0], th.tensor([1.0, 1.75]))
+    th.testing.assert_close(alive[:, 0, 0], th.tensor([0.0, 1.0]))
+    everyone, _, _ = rollout_return(AlwaysTerminatingModel(), th.zeros(2, 1, 4), actions, config)
+    th.testing.assert_close(everyone[:, 0, 0], th.tensor([1.0, 1.0]))
+    # the flags only matter when the model is episodic
+    off, _, _ = rollout_return(
+        AlwaysTerminatingModel(), th.zeros(2, 1, 4), actions, MPPIConfig(discount=0.5), episodic=episodic
+    )
+    th.testing.assert_close(off[:, 0, 0], th.tensor([1.75, 1.75]))
+
+
+def test_episodic_is_set_per_task():
+    env = make_multitask_vec_env(["Pendulum-v1", "InvertedPendulum-v5"], seed=0)  # time limit only; terminates
+    model = TDMPC2("MultiInputPolicy", env, seed=0, **small_kwargs())
+    assert model.task_episodic == [False, True] and model.episodic
+    assert model.policy.world_model.termination_head is not None
+    assert model.policy.planner_config.task_episodic == (False, True)
+    problem = model.policy.planning_problem(model.policy.obs_to_tensor(env.reset())[0])
+    assert problem.episodic.tolist() == [False, True]
+    # the plan of each env gets its task's flag: a termination head that always fires cuts only InvertedPendulum's
+    with th.no_grad():
+        model.policy.world_model.termination_head[-1].bias.fill_(50.0)
+    _, alive, _ = rollout_return(
+        problem.model,
+        problem.z.unsqueeze(1),
+        th.zeros(2, 2, 3, 1),
+        model.planner_config(),
+        episodic=problem.episodic.view(2, 1, 1),
+    )
+    assert alive[:, 0, 0].tolist() == [1.0, 0.0]
+    chosen = TDMPC2("MultiInputPolicy", env, seed=0, episodic=[True, False], **small_kwargs())
+    assert chosen.task_episodic == [True, False] and chosen.planner_config().task_episodic == (True, False)
+    none = TDMPC2("MultiInputPolicy", env, seed=0, episodic=False, **small_kwargs())
+    assert none.task_episodic == [False, False] and none.policy.world_model.termination_head is None
+    assert none.planner_config().task_episodic is None
+    with pytest.raises(ValueError, match="one flag per task"):
+        TDMPC2("MultiInputPolicy", env, episodic=[True], **small_kwargs())
+    with pytest.raises(ValueError, match="needs a multitask env"):
+        TDMPC2("MlpPolicy", "Pendulum-v1", episodic=[True], **small_kwargs())
+    with pytest.raises(ValueError, match="a list of one bool per task"):
+        TDMPC2("MultiInputPolicy", env, episodic=["yes", False], **small_kwargs())
+    env.close()
+
+
 @pytest.fixture(scope="module")
 def multitask_env():
     env = make_multitask_vec_env(TASKS, seed=0)

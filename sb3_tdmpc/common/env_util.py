@@ -95,7 +95,14 @@ def can_terminate(env: VecEnv | None) -> bool:
 
     :param env: the vectorized environment
     """
-    name = env_id(env)
+    return id_can_terminate(env_id(env))
+
+
+def id_can_terminate(name: str | None) -> bool:
+    """
+    :param name: an environment id (None: unknown)
+    :return: False when the id is known to end episodes only by time limit (``NON_TERMINATING_ID_PREFIXES``)
+    """
     return name is None or not name.startswith(NON_TERMINATING_ID_PREFIXES)
 
 

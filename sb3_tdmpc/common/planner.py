@@ -37,6 +37,8 @@ class MPPIConfig:
         (TD-MPC: 0.1; TD-MPC2: 0, the elite mean alone)
     :param task_discounts: multitask TD-MPC2: the discount of each task, in task-index order (the policy gives
         :func:`plan` the discount of each environment's task); None: ``discount`` for every environment
+    :param task_episodic: multitask TD-MPC2 with ``episodic``: whether each task ends at (predicted) terminations, in
+        task-index order (the policy gives :func:`plan` the flag of each environment's task); None: every task does
     """
 
     horizon: int = 3
@@ -52,6 +54,7 @@ class MPPIConfig:
     planner: str = "mppi"
     momentum: float = 0.0
     task_discounts: tuple[float, ...] | None = None
+    task_episodic: tuple[bool, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -75,6 +78,10 @@ class MPPIConfig:
             self.task_discounts = tuple(float(value) for value in self.task_discounts)
             if not self.task_discounts or not all(0 < value <= 1 for value in self.task_discounts):
                 raise ValueError(f"task_discounts={self.task_discounts}: need one discount in (0, 1] per task.")
+        if self.task_episodic is not None:
+            self.task_episodic = tuple(bool(flag) for flag in self.task_episodic)
+            if not self.task_episodic:
+                raise ValueError("task_episodic=(): need one flag per task, or None.")
 
 
 @dataclass(frozen=True)
@@ -169,7 +176,12 @@ class Plan(NamedTuple):
 
 
 def rollout_return(
-    model: PlanningModel, z: th.Tensor, actions: th.Tensor, config: MPPIConfig, discount: th.Tensor | None = None
+    model: PlanningModel,
+    z: th.Tensor,
+    actions: th.Tensor,
+    config: MPPIConfig,
+    discount: th.Tensor | None = None,
+    episodic: th.Tensor | None = None,
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
     Discounted reward of action sequences ``sum_t gamma^t R(z_t, a_t)`` (stopped after a predicted termination when
@@ -182,6 +194,8 @@ def rollout_return(
     :param config: planner settings (discount, episodic)
     :param discount: discount of each sequence, broadcasting against the returns (..., 1) (e.g. (n_envs, 1, 1): one
         per env, the multitask per-task discounts); None: ``config.discount``
+    :param episodic: with ``config.episodic``, whether each sequence stops at a predicted termination (bool,
+        broadcasting against the returns, e.g. (n_envs, 1, 1): the multitask per-task flags); None: every sequence does
     :return: the discounted return (..., 1), the "not terminated" mask (..., 1) and the final latents (..., latent_dim)
     """
     value = th.zeros((), device=z.device, dtype=z.dtype)
@@ -195,7 +209,8 @@ def rollout_return(
         weight = weight * step_discount
         if config.episodic:
             # A termination logit above 0 means p(termination) > 0.5.
-            alive = alive * (model.termination(z) <= 0).to(z.dtype)
+            survives = (model.termination(z) <= 0).to(z.dtype)
+            alive = alive * (survives if episodic is None else th.where(episodic, survives, 1.0))
     return value, alive.expand_as(value), z.expand(*value.shape[:-1], z.shape[-1])
 
 
@@ -237,6 +252,7 @@ def plan(
     min_std: float | None = None,
     action_mask: th.Tensor | None = None,
     discount: th.Tensor | None = None,
+    episodic: th.Tensor | None = None,
 ) -> Plan:
     """
     MPPI (TD-MPC2, Alg. 1; TD-MPC, Alg. 1): sample sequences around the mean (plus policy rollouts), score them with the
@@ -268,6 +284,8 @@ def plan(
         action_dim); the sampled sequences, the refitted mean and std are multiplied by it (TD-MPC2's multitask
         planning), so the padded entries of every plan are exactly 0. None: every entry is planned
     :param discount: discount of each environment (n_envs,) (multitask: its task's); None: ``config.discount``
+    :param episodic: with ``config.episodic``, whether each environment's plans stop at predicted terminations
+        (n_envs,) bool (multitask: its task's flag); None: all do
     :return: the plan
     """
     horizon = config.horizon if horizon is None else horizon
@@ -281,6 +299,7 @@ def plan(
     # Per env, shaped like the returns (n_envs, num_samples, 1).
     env_discount = None if discount is None else discount.view(n_envs, 1, 1).to(z.dtype)
     final_discount = (config.discount if env_discount is None else env_discount) ** horizon
+    env_episodic = None if episodic is None else episodic.view(n_envs, 1, 1)
     # (1, n_envs, 1, A): broadcasts against the sequences (H, n_envs, num_samples, A) and their mean/std (H, n_envs, A)
     sequence_mask = None if action_mask is None else action_mask.view(1, n_envs, 1, action_dim).to(z.dtype)
     z_env = z.unsqueeze(1)  # (n_envs, 1, latent): shared by all sequences of an env
@@ -297,7 +316,9 @@ def plan(
             actions[t, :, :num_pi] = pi_action
             if t < horizon - 1:
                 z_pi = model.next(z_pi, pi_action)
-        pi_return, pi_alive, pi_final_z = rollout_return(model, z_env, actions[:, :, :num_pi], config, env_discount)
+        pi_return, pi_alive, pi_final_z = rollout_return(
+            model, z_env, actions[:, :, :num_pi], config, env_discount, env_episodic
+        )
 
     mean = warm_start_mean[:, :horizon].transpose(0, 1).to(z.dtype)  # (H, n_envs, A)
     std = th.full_like(mean, config.max_std)
@@ -307,7 +328,7 @@ def plan(
         th.addcmul(mean.unsqueeze(2), std.unsqueeze(2), noise, out=sampled).clamp_(-1, 1)
         if sequence_mask is not None:
             sampled.mul_(sequence_mask)
-        value, alive, final_z = rollout_return(model, z_env, sampled, config, env_discount)
+        value, alive, final_z = rollout_return(model, z_env, sampled, config, env_discount, env_episodic)
         if num_pi > 0:
             value, alive = th.cat([pi_return, value], dim=1), th.cat([pi_alive, alive], dim=1)
             final_z = th.cat([pi_final_z, final_z], dim=1)

@@ -111,6 +111,7 @@ class PlanningProblem(NamedTuple):
     z: th.Tensor  # latent state of each env, (n_envs, latent_dim)
     action_mask: th.Tensor | None  # multitask: 1 on the action entries of each env's task, (n_envs, action_dim)
     discount: th.Tensor | None  # multitask: the discount of each env's task, (n_envs,)
+    episodic: th.Tensor | None = None  # multitask: whether each env's task ends at terminations, (n_envs,) bool
 
 
 class PriorAction(NamedTuple):
@@ -203,6 +204,7 @@ class PlanningPolicy(BasePolicy):
                 min_std=self.planning_min_std,
                 action_mask=problem.action_mask,
                 discount=problem.discount,
+                episodic=problem.episodic,
             )
 
     def planning_problem(self, obs: PyTorchObs) -> PlanningProblem:

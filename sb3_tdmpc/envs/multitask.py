@@ -187,6 +187,7 @@ def make_multitask_vec_env(
     wrapper_class: Callable[[gym.Env], gym.Env] | None = None,
     vec_env_cls: type[DummyVecEnv] | type[SubprocVecEnv] | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
+    known_tasks: Sequence[TaskSpec] = (),
 ) -> MultitaskVecEnv:
     """
     Build one VecEnv over several tasks, ``n_envs_per_task`` columns each (task ``i`` in columns
@@ -203,11 +204,21 @@ def make_multitask_vec_env(
     :param wrapper_class: applied to each task's env after Monitor, before padding
     :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``
     :param vec_env_kwargs: keyword arguments of ``vec_env_cls``
+    :param known_tasks: tasks a multitask model was trained on (``model.tasks``), given to adapt it to the tasks of
+        ``env_ids`` (:meth:`~sb3_tdmpc.TDMPC2.adapt_to_task`): they keep the first task indices and the padded
+        dimensions, get no env column, and ``env_ids`` are numbered after them
     :return: the multitask VecEnv
     """
     env_ids = list(env_ids)
-    if len(env_ids) < 2 or len(set(env_ids)) != len(env_ids):
-        raise ValueError(f"make_multitask_vec_env needs at least 2 distinct env ids, got {env_ids}.")
+    known_tasks = list(known_tasks)
+    known_names = [task.name for task in known_tasks]
+    if len(env_ids) + len(known_tasks) < 2 or len(set(env_ids + known_names)) != len(env_ids) + len(known_tasks):
+        raise ValueError(
+            f"make_multitask_vec_env needs at least 2 distinct tasks, got {env_ids}"
+            + (f" after the known tasks {known_names}." if known_tasks else ".")
+        )
+    if not env_ids:
+        raise ValueError("make_multitask_vec_env needs at least one env id to build env columns for.")
     if isinstance(n_envs_per_task, bool) or not isinstance(n_envs_per_task, int) or n_envs_per_task < 1:
         raise ValueError(f"n_envs_per_task must be an integer >= 1, got {n_envs_per_task!r}.")
     env_kwargs = env_kwargs or {}
@@ -219,7 +230,7 @@ def make_multitask_vec_env(
         env = gym.make(env_id, **env_kwargs.get(env_id, {}))
         return wrapper_class(env) if wrapper_class is not None else env
 
-    tasks = []
+    tasks = list(known_tasks)
     for env_id in env_ids:
         probe = build(env_id)  # the task's own spaces and time limit, before any column is built
         check_task_spaces(probe, env_id)
@@ -228,16 +239,25 @@ def make_multitask_vec_env(
         probe.close()
     obs_dim = max(task.obs_dim for task in tasks)
     action_dim = max(task.action_dim for task in tasks)
-    column_tasks = np.repeat(np.arange(len(tasks)), n_envs_per_task)
+    if known_tasks:
+        known_obs_dim, known_action_dim = max(t.obs_dim for t in known_tasks), max(t.action_dim for t in known_tasks)
+        if (obs_dim, action_dim) != (known_obs_dim, known_action_dim):
+            raise ValueError(
+                f"tasks {env_ids} have observations of up to {obs_dim} or actions of up to {action_dim} dimensions, "
+                f"more than the known tasks' padded {known_obs_dim} and {known_action_dim}: a trained model's input and "
+                "output sizes are fixed, so a new task must fit in them."
+            )
+    column_tasks = np.repeat(np.arange(len(known_tasks), len(tasks)), n_envs_per_task)
 
     def make_column(column: int, task_index: int) -> Callable[[], gym.Env]:
         def thunk() -> gym.Env:
-            env = gym.make(env_ids[task_index], **env_kwargs.get(env_ids[task_index], {}))
+            env_id = tasks[task_index].name
+            env = gym.make(env_id, **env_kwargs.get(env_id, {}))
             path = None if monitor_dir is None else f"{monitor_dir}/{column}"
             env = Monitor(env, filename=path, **(monitor_kwargs or {}))
             if wrapper_class is not None:
                 env = wrapper_class(env)
-            padded = PaddedTaskEnv(env, task_index, len(tasks), obs_dim, action_dim, task_name=env_ids[task_index])
+            padded = PaddedTaskEnv(env, task_index, len(tasks), obs_dim, action_dim, task_name=env_id)
             if seed is not None:
                 padded.action_space.seed(seed + column)
             return padded

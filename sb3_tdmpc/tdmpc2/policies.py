@@ -348,15 +348,18 @@ class TDMPC2Policy(PlanningPolicy):
         """
         :param obs: batched observations as tensors on the policy's device
         :return: the world model and the latent of every env; multitask: the model conditioned on each env's task,
-            with the task's action mask and discount (``planner_config.task_discounts``, else ``discount``)
+            with the task's action mask, discount (``planner_config.task_discounts``, else ``discount``) and episodic
+            flag (``planner_config.task_episodic``, else ``episodic``)
         """
         observation, task = self.preprocess_with_task(obs)
         z = self.world_model.encode(observation, task)
         if task is None:
             return PlanningProblem(self.world_model, z, None, None)  # type: ignore[arg-type]
-        task_discounts = self.planner_config.task_discounts
+        task_discounts, task_episodic = self.planner_config.task_discounts, self.planner_config.task_episodic
         discount = None if task_discounts is None else th.tensor(task_discounts, device=z.device)[task]
-        return PlanningProblem(TaskConditionedModel(self.world_model, task), z, self.world_model.action_masks[task], discount)
+        episodic = None if task_episodic is None else th.tensor(task_episodic, device=z.device)[task]
+        model = TaskConditionedModel(self.world_model, task)
+        return PlanningProblem(model, z, self.world_model.action_masks[task], discount, episodic)
 
     def act_with_prior(self, obs: PyTorchObs) -> PolicySample:
         """

@@ -1,5 +1,6 @@
 """TD-MPC2 (and its TD-M(PC)^2 policy constraint) as a Stable-Baselines3 off-policy algorithm."""
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -8,7 +9,8 @@ import torch.nn.functional as F
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_tdmpc.common.base import TDMPCBase, base_arguments
 from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
@@ -16,13 +18,14 @@ from sb3_tdmpc.common.env_util import (
     can_terminate,
     discount_from_episode_length,
     episode_length,
+    id_can_terminate,
     is_gymnasium_mujoco,
     task_discount,
 )
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.common.prioritized import importance_weights
-from sb3_tdmpc.envs.multitask import TASK_KEY, is_multitask_space
+from sb3_tdmpc.envs.multitask import TASK_KEY, TaskSpec, is_multitask_space
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 
@@ -73,7 +76,10 @@ class TDMPC2(TDMPCBase):
     :param enc_lr_scale: learning-rate multiplier of the encoder
     :param grad_clip_norm: max gradient norm of both updates
     :param episodic: learn a termination head and cut planned returns at predicted terminations;
-        "auto" = True unless the env id is known to end only by time limit (DMControl, Meta-World, Pendulum...)
+        "auto" = True unless the env id is known to end only by time limit (DMControl, Meta-World, Pendulum...).
+        Multitask: one flag per task (``task_episodic``; "auto" from each task's id, or a list of one bool per task);
+        the head is built when any task is episodic, learns from the windows of every task, and only the plans of the
+        episodic tasks stop at its predicted terminations
     :param multitask: TD-MPC2's multitask model (a task embedding conditions every network; planning and the policy
         prior leave each task's padded action entries at 0; one discount per task): "auto" = True when the
         observations are those of :func:`~sb3_tdmpc.envs.make_multitask_vec_env` (a Dict of exactly an
@@ -152,7 +158,7 @@ class TDMPC2(TDMPCBase):
         entropy_coef: float = 1e-4,
         enc_lr_scale: float = 0.3,
         grad_clip_norm: float = 20.0,
-        episodic: bool | str = "auto",
+        episodic: bool | str | list[bool] = "auto",
         multitask: bool | str = "auto",
         iterations: int | str = "auto",
         num_samples: int = 512,
@@ -196,6 +202,9 @@ class TDMPC2(TDMPCBase):
         # Multitask: the env's action masks (n_tasks, action_dim) and the discount of each task.
         self.action_masks: list[list[float]] | None = None
         self.task_gammas: list[float] | None = None
+        self.tasks: list[TaskSpec] | None = None  # multitask: the tasks trained on (their ids, dimensions, lengths)
+        self.task_episodic: list[bool] | None = None  # multitask: whether each task ends at terminations
+        self.trainable = "all"  # or "task_embedding" (adapt_to_task's default fine-tuning)
         self.consistency_coef = consistency_coef
         self.reward_coef = reward_coef
         self.value_coef = value_coef
@@ -219,8 +228,11 @@ class TDMPC2(TDMPCBase):
 
     def _check_settings(self) -> None:
         super()._check_settings()
-        if isinstance(self.episodic_setting, str) and self.episodic_setting != "auto":
-            raise ValueError(f"episodic={self.episodic_setting!r}: use 'auto', True or False.")
+        setting = self.episodic_setting
+        if (isinstance(setting, str) and setting != "auto") or (
+            isinstance(setting, list | tuple) and not (setting and all(isinstance(flag, bool | np.bool_) for flag in setting))
+        ):
+            raise ValueError(f"episodic={setting!r}: use 'auto', True, False, or (multitask) a list of one bool per task.")
         if not (self.multitask_setting == "auto" or isinstance(self.multitask_setting, bool | np.bool_)):
             raise ValueError(f"multitask={self.multitask_setting!r}: use 'auto', True or False.")
         if self.multitask_setting != "auto" and self.multitask_setting and not is_multitask_space(self.observation_space):
@@ -253,7 +265,9 @@ class TDMPC2(TDMPCBase):
             self.rho = float(self.rho_setting)
         if self.learning_starts_setting != "auto":
             self.learning_starts = int(self.learning_starts_setting)
-        if self.episodic_setting != "auto":
+        if isinstance(self.episodic_setting, list | tuple):
+            self.episodic = any(self.episodic_setting)
+        elif self.episodic_setting != "auto":
             self.episodic = bool(self.episodic_setting)
         if self.iterations_setting == "auto":
             action_dim = int(np.prod(self.action_space.shape))  # type: ignore[union-attr]
@@ -272,7 +286,12 @@ class TDMPC2(TDMPCBase):
         else:
             self.multitask = bool(self.multitask_setting)
         if not self.multitask:
-            self.action_masks, self.task_gammas = None, None
+            if isinstance(self.episodic_setting, list | tuple):
+                raise ValueError(
+                    f"episodic={self.episodic_setting}: one flag per task needs a multitask env (make_multitask_vec_env); "
+                    "use True or False."
+                )
+            self.action_masks, self.task_gammas, self.tasks, self.task_episodic = None, None, None, None
             return
         if self.env is not None:
             if not (hasattr(self.env, "action_masks") and hasattr(self.env, "tasks")):
@@ -282,10 +301,21 @@ class TDMPC2(TDMPCBase):
                     "or pass multitask=False for one model that sees the task one-hot encoded."
                 )
             self.action_masks = np.asarray(self.env.action_masks(), dtype=np.float32).tolist()
+            self.tasks = list(self.env.tasks)
             if self.gamma_setting == "auto":
                 self.task_gammas = [task_discount(task) for task in self.env.tasks]
+            if self.episodic_setting == "auto":
+                self.task_episodic = [id_can_terminate(task.name) for task in self.tasks]
+                self.episodic = any(self.task_episodic)
+        n_tasks = int(self.observation_space[TASK_KEY].n)  # type: ignore[index]
+        if isinstance(self.episodic_setting, list | tuple):
+            if len(self.episodic_setting) != n_tasks:
+                raise ValueError(f"episodic={self.episodic_setting}: need one flag per task ({n_tasks}).")
+            self.task_episodic = [bool(flag) for flag in self.episodic_setting]
+        elif self.episodic_setting != "auto":
+            self.task_episodic = [bool(self.episodic_setting)] * n_tasks
         if self.gamma_setting != "auto":
-            self.task_gammas = [float(self.gamma_setting)] * int(self.observation_space[TASK_KEY].n)  # type: ignore[index]
+            self.task_gammas = [float(self.gamma_setting)] * n_tasks
         if self.action_masks is None or self.task_gammas is None:
             raise ValueError("A multitask model needs its env (make_multitask_vec_env) to read the tasks from.")
 
@@ -304,6 +334,7 @@ class TDMPC2(TDMPCBase):
             episodic=self.episodic,
             planner=self.planner,
             task_discounts=None if self.task_gammas is None else tuple(self.task_gammas),
+            task_episodic=tuple(self.task_episodic) if self.episodic and self.task_episodic is not None else None,
         )
 
     def _derived_policy_kwargs(self) -> dict[str, Any]:
@@ -317,9 +348,76 @@ class TDMPC2(TDMPCBase):
     def _setup_model(self) -> None:
         if "multitask_setting" not in self.__dict__:  # a model saved before the multitask setting existed
             self.multitask_setting, self.multitask, self.action_masks, self.task_gammas = False, False, None, None
+        self.__dict__.setdefault("tasks", None)  # saved before the tasks were stored
+        self.__dict__.setdefault("task_episodic", None)
+        self.__dict__.setdefault("trainable", "all")
         super()._setup_model()
+        self.set_trainable(self.trainable)
         if self.compile:
             self.policy.world_model.compile()
+
+    def set_trainable(self, trainable: str) -> None:
+        """
+        Which weights the updates change (kept with the model and applied again by ``load``).
+
+        :param trainable: "all" (every network, the default) or "task_embedding" (the task embedding only: the
+            encoder, dynamics, reward, termination, Q and policy-prior weights stay as they are, as in TD-MPC2's
+            few-shot adaptation; :meth:`adapt_to_task` sets it)
+        """
+        if trainable not in ("all", "task_embedding"):
+            raise ValueError(f"trainable={trainable!r}: use 'all' or 'task_embedding'.")
+        model = self.policy.world_model
+        if trainable == "task_embedding" and model.task_embedding is None:
+            raise ValueError("trainable='task_embedding' needs a multitask model (it has no task embedding).")
+        model.requires_grad_(trainable == "all")
+        model.target_q.requires_grad_(False)
+        if model.task_embedding is not None:
+            model.task_embedding.requires_grad_(True)
+        self.trainable = trainable
+
+    def adapt_to_task(
+        self,
+        env: "str | Sequence[str] | VecEnv",
+        total_timesteps: int,
+        finetune: str = "embedding",
+        init_embedding: str = "mean",
+        learning_starts: int | str | None = None,
+        seed: int | None = None,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "TDMPC2_adapt",
+        progress_bar: bool = False,
+    ) -> "TDMPC2":
+        """
+        Adapt this multitask model to a task it has not been trained on, as TD-MPC2's few-shot experiments did: a new
+        model that knows one more task (a task-embedding row per new task, every other weight and the running Q scale
+        copied; fresh optimizers, an empty replay buffer), trained online on the new task for ``total_timesteps``. This
+        model is left as it is.
+
+        :param env: the new task's env id (a 1-D Box observation of at most this model's padded observation dimension,
+            actions of at most its action dimension), several ids, or a VecEnv built with
+            ``make_multitask_vec_env(new_env_ids, known_tasks=model.tasks, ...)`` (own seeds, Monitor folder, wrappers,
+            ``SubprocVecEnv``; its columns may include trained tasks too)
+        :param total_timesteps: env steps on the new task(s)
+        :param finetune: "embedding" (default: only the task embedding learns, the networks stay as trained) or "all"
+            (every network is fine-tuned)
+        :param init_embedding: the new rows start at "mean" (the mean of the trained tasks' embeddings, default),
+            "random" (as in an untrained model) or the embedding of a trained task, given by its name
+        :param learning_starts: random-action seed steps (then that many updates) on the new task; None: this model's
+            setting ("auto": ``max(1000, 5 * episode_length)``)
+        :param seed: seed of the new model and of the env built from ids (None: this model's)
+        :param callback: callback(s) of the fine-tuning ``learn``
+        :param log_interval: as in ``learn``
+        :param tb_log_name: tensorboard run name
+        :param progress_bar: as in ``learn``
+        :return: the adapted model (``.env`` is the new task's env, ``.tasks`` the known tasks then the new ones)
+        """
+        from sb3_tdmpc.tdmpc2.adaptation import adapted_model
+
+        new = adapted_model(self, env, finetune, init_embedding, learning_starts, seed)
+        return new.learn(
+            total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name, progress_bar=progress_bar
+        )
 
     def _record_train_state(self) -> None:
         self.logger.record("train/q_scale", float(self.policy.world_model.q_scale.item()))
@@ -423,6 +521,9 @@ class TDMPC2(TDMPCBase):
             metrics["policy_constraint_loss"] = constraint_loss.detach()
             metrics["policy_constraint_active"] = active.detach()
         metrics["pi_loss"] = pi_loss.detach()
+        if not any(parameter.requires_grad for parameter in model.policy_prior.parameters()):  # trainable="task_embedding"
+            self._raise_if_not_finite({"pi_loss": pi_loss})
+            return metrics
         self.policy.pi_optimizer.zero_grad(set_to_none=True)
         pi_loss.backward()
         pi_grad_norm = th.nn.utils.clip_grad_norm_(model.policy_prior.parameters(), self.grad_clip_norm)
