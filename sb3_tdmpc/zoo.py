@@ -43,6 +43,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from sb3_tdmpc import common
 from sb3_tdmpc.common.callbacks import MultitaskEvalCallback
 from sb3_tdmpc.envs import MULTITASK_GROUPS, make_multitask_vec_env, register_envs
+from sb3_tdmpc.envs.multitask import group_env_kwargs
 
 HYPERPARAMS_DIR = Path(__file__).parent / "zoo_hyperparams"
 DEFAULT_ALGO = "tdmpc2"
@@ -137,7 +138,7 @@ def create_envs(self: ExperimentManager, n_envs: int, eval_env: bool = False, no
         tasks,
         n_envs_per_task=max(n_envs // len(tasks), 1),
         seed=self.seed,
-        env_kwargs={task: env_kwargs for task in tasks} if env_kwargs else None,
+        env_kwargs=group_env_kwargs(group, env_kwargs),
         monitor_dir=None if eval_env or no_log else self.save_path,
         monitor_kwargs=self.monitor_kwargs,
         wrapper_class=self.env_wrapper,
@@ -178,7 +179,7 @@ def create_test_env(
         tasks,
         n_envs_per_task=max(n_envs // len(tasks), 1),
         seed=seed,
-        env_kwargs={task: env_kwargs for task in tasks} if env_kwargs else None,
+        env_kwargs=group_env_kwargs(env_id, env_kwargs),
         monitor_dir=log_dir,
         wrapper_class=rl_zoo3.utils.get_wrapper_class(hyperparams),
         vec_env_cls=vec_env_cls,

@@ -204,3 +204,33 @@ def test_metaworld_protocol_100_agent_steps():
 @pytest.mark.parametrize("env_id", registered_env_ids())
 def test_every_registered_env_constructs_and_steps(env_id: str):
     check_steps(env_id).close()
+
+
+@needs_metaworld
+def test_mt10_group_takes_its_tasks_and_goals_from_metaworld_s_benchmark():
+    import metaworld
+
+    from sb3_tdmpc.envs import MULTITASK_GROUPS
+    from sb3_tdmpc.envs.meta_world import multitask_benchmark
+    from sb3_tdmpc.envs.multitask import group_env_kwargs
+
+    benchmark = multitask_benchmark("MT10", 0)
+    group = MULTITASK_GROUPS["mt/mw-mt10-v3"]
+    assert [tdmpc_envs.metaworld_id(name.removesuffix("-v3")) for name in benchmark.train_classes] == list(group)
+    kwargs = group_env_kwargs("mt/mw-mt10-v3", {"seed": 0})["mw/push-v3"]
+    assert kwargs == {"benchmark": "MT10", "seed": 0}
+    env = gym.make("mw/push-v3", **kwargs)
+    inner = env
+    while not isinstance(inner, metaworld.RandomTaskSelectWrapper):
+        inner = inner.env
+    assert inner.tasks == [task for task in benchmark.train_tasks if task.env_name == "push-v3"] and len(inner.tasks) == 50
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (39,) and obs.dtype == np.float32 and np.any(obs[-3:] != 0)  # the goal is observable
+    for step in range(1, 101):
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        assert "is_success" in info and not terminated
+        assert truncated == (step == 100)
+    with pytest.raises(ValueError, match="not a task of Meta-World MT10"):
+        gym.make("mw/assembly-v3", benchmark="MT10", seed=0)
+    with pytest.raises(ValueError, match="benchmark='MT3'"):
+        gym.make("mw/reach-v3", benchmark="MT3")

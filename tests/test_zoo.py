@@ -78,6 +78,7 @@ YML_ENV_IDS = [
     "mt/dmc-cartpole-v0",
     "mt/dmc-walker-v0",
     "mt/dmc-mixed-v0",
+    "mt/mw-mt10-v3",
 ]
 
 
@@ -163,7 +164,7 @@ def test_yml_files_cover_the_same_env_ids():
             assert hyperparams["policy"] == expected_policy
     for env_id in YML_ENV_IDS:
         hyperparams = configs["tdmpc2"][env_id]
-        if env_id.startswith(("dmc/", "mw/", "mt/dmc")):
+        if env_id.startswith(("dmc/", "mw/", "mt/")):
             assert hyperparams["episodic"] is False
         assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"] == configs["tdmpc"][env_id]["n_timesteps"]
     # the official per-task settings of TD-MPC (cfgs/tasks/humanoid.yaml, dog.yaml)
@@ -275,6 +276,18 @@ def test_task_group_trains_one_column_per_task_and_evaluates_each(tmp_path: Path
         assert f"{task}/mean_reward" in result.stdout
     result = run_module("sb3_tdmpc.enjoy", *common, "--no-render", "-n", "20", cwd=tmp_path)
     assert "mt-dmc-cartpole-v0.zip" in result.stdout
+
+
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs metaworld (pip install sb3-tdmpc[envs])")
+def test_mt10_group_trains_the_ten_metaworld_tasks(tmp_path: Path):
+    args = ["--algo", "tdmpc2", "--env", "mt/mw-mt10-v3", "-f", "logs", *TDMPC2_TINY, "-n", "60", "--eval-freq", "-1"]
+    result = train(*args, cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc2" / "mt-mw-mt10-v3_1"
+    assert "Using 10 environments" in result.stdout
+    assert len(list(run.glob("*.monitor.csv"))) == 10
+    model = sb3_tdmpc.TDMPC2.load(run / "mt-mw-mt10-v3.zip")
+    assert model.multitask and [task.name for task in model.tasks][:2] == ["mw/reach-v3", "mw/push-v3"]
+    assert model.task_episodic == [False] * 10 and model.task_gammas == pytest.approx([0.95] * 10)  # 100 steps
 
 
 @pytest.mark.parametrize("algo", ALGO_NAMES)

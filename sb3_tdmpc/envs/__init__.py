@@ -6,8 +6,9 @@ Gymnasium ids for the TD-MPC2 paper's benchmark protocol.
   500 agent steps (1000 simulator steps) per episode.
 - ``mw/<task>-v3`` (``mw/reach-v3``, ``mw/pick-place-v3``): Meta-World v3 MT1, goal observable,
   action repeat 2, 100 agent steps per episode, ``info["is_success"]`` from ``info["success"]``.
-- ``mt/<group>-v0`` (``mt/dmc-cartpole-v0``): a group of the above run as one VecEnv, a column per task, built by
-  :func:`make_multitask_vec_env` (``sb3_tdmpc.envs.multitask``) or by the zoo's train command.
+- ``mt/<group>-v<n>`` (``mt/dmc-cartpole-v0``, ``mt/mw-mt10-v3``): a group of the above run as one VecEnv, a column
+  per task, built by :func:`make_multitask_vec_env` (``sb3_tdmpc.envs.multitask``) or by the zoo's train command;
+  ``mt/mw-mt10-v3`` takes its ten tasks and their goals from ``metaworld.MT10``.
 
 The task part of an id is the task name of the paper's results (``walker-walk``, ``mw-reach``),
 see :func:`paper_task_name`. Registering is cheap: dm_control and metaworld (``pip install sb3-tdmpc[envs]``)

@@ -35,14 +35,43 @@ MULTITASK_GROUPS: dict[str, tuple[str, ...]] = {
     "mt/dmc-walker-v0": ("dmc/walker-stand-v0", "dmc/walker-walk-v0", "dmc/walker-run-v0"),
     # four embodiments: observations 5, 3, 6 and 17 dimensions, actions 1, 1, 2 and 6
     "mt/dmc-mixed-v0": ("dmc/cartpole-swingup-v0", "dmc/pendulum-swingup-v0", "dmc/reacher-easy-v0", "dmc/cheetah-run-v0"),
+    # Meta-World MT10 (metaworld.MT10's tasks and goals, the mw/ protocol: action repeat 2, 100 agent steps)
+    "mt/mw-mt10-v3": tuple(
+        f"mw/{task}-v3"
+        for task in (
+            "reach",
+            "push",
+            "pick-place",
+            "door-open",
+            "drawer-open",
+            "drawer-close",
+            "button-press-topdown",
+            "peg-insert-side",
+            "window-open",
+            "window-close",
+        )
+    ),
 }
+# Keyword arguments of every task's gym.make in a group (the user's env_kwargs are added to them).
+MULTITASK_GROUP_ENV_KWARGS: dict[str, dict[str, Any]] = {"mt/mw-mt10-v3": {"benchmark": "MT10"}}
+
+
+def group_env_kwargs(group: str, env_kwargs: dict[str, Any] | None = None) -> dict[str, dict[str, Any]] | None:
+    """
+    :param group: an ``mt/`` group id
+    :param env_kwargs: keyword arguments for every task of the group (the zoo's ``env_kwargs``)
+    :return: ``make_multitask_vec_env``'s ``env_kwargs`` of the group (per task), None when there are none
+    """
+    kwargs = {**MULTITASK_GROUP_ENV_KWARGS.get(group, {}), **(env_kwargs or {})}
+    return {task: dict(kwargs) for task in MULTITASK_GROUPS[group]} if kwargs else None
 
 
 def refuse_single_env(group: str, **_: Any) -> gym.Env:
     """Entry point of the ``mt/`` ids: a group of tasks is a VecEnv, not one env."""
     raise ValueError(
         f"{group} is a group of tasks {MULTITASK_GROUPS[group]}, which runs as one VecEnv with a column per task: "
-        f"build it with sb3_tdmpc.envs.make_multitask_vec_env(MULTITASK_GROUPS[{group!r}]), or train it with "
+        f"build it with sb3_tdmpc.envs.make_multitask_vec_env(MULTITASK_GROUPS[{group!r}], "
+        f"env_kwargs=group_env_kwargs({group!r})) (from sb3_tdmpc.envs.multitask), or train it with "
         f"python -m sb3_tdmpc.train --env {group} (n_envs is per task there)."
     )
 

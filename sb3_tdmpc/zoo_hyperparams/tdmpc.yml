@@ -164,3 +164,9 @@ mt/dmc-walker-v0:
 mt/dmc-mixed-v0:
   <<: *mt-defaults
   n_timesteps: !!float 2e6
+
+# Meta-World MT10 (metaworld.MT10's tasks and goals; no published online budget: 1M steps per task)
+mt/mw-mt10-v3:
+  <<: *mt-defaults
+  n_timesteps: !!float 1e7
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
