@@ -26,6 +26,7 @@ PYTHON_CUTS = {
     "learn(20_000)": "learn(300)",
     "learn(4_000)": "learn(60)",
     "learn(3_000)": "learn(60)",
+    "total_timesteps=3_000, learning_starts=1000": "total_timesteps=60, learning_starts=30",
 }
 # Training flags of the zoo-style commands -> cut values (added when missing).
 TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
