@@ -15,6 +15,7 @@ import argparse
 import json
 import platform
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +38,16 @@ def curve_of(log_path: Path) -> dict[int, float]:
         return {int(step): float(value) for step, value in zip(log["timesteps"], log["results"].mean(axis=1), strict=True)}
 
 
-def run_mode(args: argparse.Namespace, trained: TDMPC2, mode: str, seed: int, log_path: Path) -> dict[int, float]:
-    """Train one run (an adaptation of ``trained`` or a model from scratch) and return its evaluation curve."""
+def run_mode(args: argparse.Namespace, mode: str, seed: int) -> tuple[dict[int, float], float]:
+    """
+    Train one run (an adaptation of the trained model or a model from scratch).
+
+    :return: its evaluation curve and its training time in seconds
+    """
+    th.set_num_threads(args.threads)
+    start = time.perf_counter()
+    trained = TDMPC2.load(args.model, device="cpu")
+    log_path = args.log_folder / f"{mode}_seed{seed}"
     evaluation = dict(n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(log_path), verbose=0)
     learning_starts = args.learning_starts if args.learning_starts is not None else trained.learning_starts_setting
     if mode == "scratch":
@@ -58,7 +67,7 @@ def run_mode(args: argparse.Namespace, trained: TDMPC2, mode: str, seed: int, lo
             seed=seed,
             callback=EvalCallback(eval_env, **evaluation),
         )
-    return curve_of(log_path)
+    return curve_of(log_path), time.perf_counter() - start
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -71,7 +80,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1")
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     parser.add_argument("--learning-starts", type=int, help="seed phase of every run (default: the model's setting)")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of each run")
+    parser.add_argument("--jobs", type=int, default=1, help="runs at the same time (one process each)")
     parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs/adaptation"))
     parser.add_argument("--output", type=Path)
     args = parser.parse_args(argv)
@@ -82,11 +92,15 @@ def main(argv: list[str] | None = None) -> None:
 
     runs: dict[str, list[dict[int, float]]] = {mode: [] for mode in args.modes}
     times: dict[str, list[float]] = {mode: [] for mode in args.modes}
-    for seed in range(args.seeds):
-        for mode in args.modes:
-            start = time.perf_counter()
-            runs[mode].append(run_mode(args, trained, mode, seed, args.log_folder / f"{mode}_seed{seed}"))
-            times[mode].append(time.perf_counter() - start)
+    jobs = [(mode, seed) for seed in range(args.seeds) for mode in args.modes]
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            results = list(pool.map(run_mode, [args] * len(jobs), *zip(*jobs, strict=True)))
+    else:
+        results = [run_mode(args, mode, seed) for mode, seed in jobs]
+    for (mode, _), (curve, seconds) in zip(jobs, results, strict=True):
+        runs[mode].append(curve)
+        times[mode].append(seconds)
 
     print(f"\n{args.env} after training on {[short_task_name(t.name) for t in trained.tasks]} (mean eval return)")
     print(f"{'step':>8}" + "".join(f"{mode:>12}" for mode in args.modes))

@@ -103,21 +103,24 @@ def test_multitask_benchmark_reports_every_task_of_both_kinds_of_runs(tmp_path, 
 def test_adaptation_benchmark_compares_adapted_and_scratch_runs(tmp_path):
     from sb3_tdmpc.envs import make_multitask_vec_env
 
-    spec = importlib.util.spec_from_file_location("adaptation_benchmark", ROOT / "benchmarks" / "adaptation.py")
-    benchmark = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(benchmark)
     known = ["InvertedPendulum-v5", "Reacher-v5"]
     trained = TDMPC2("MultiInputPolicy", make_multitask_vec_env(known, seed=0), **small_kwargs())
     trained.learn(40)
     trained.save(tmp_path / "multitask.zip")
     output = tmp_path / "adaptation.json"
-    budget = ["--steps", "40", "--eval-freq", "20", "--eval-episodes", "1", "--learning-starts", "20"]
-    arguments = ["--model", str(tmp_path / "multitask.zip"), "--env", "Pendulum-v1", *budget]
-    benchmark.main([*arguments, "--modes", "embedding", "scratch", "-f", str(tmp_path / "logs"), "--output", str(output)])
+    budget = ["--steps", "40", "--eval-freq", "20", "--eval-episodes", "1", "--learning-starts", "20", "--jobs", "2"]
+    arguments = ["--model", str(tmp_path / "multitask.zip"), "--env", "Pendulum-v1", "--modes", "embedding", "scratch"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "benchmarks/adaptation.py", *arguments, *budget, "-f", str(tmp_path / "logs")]
+    result = subprocess.run(
+        [*command, "--output", str(output)], cwd=ROOT, env=env, capture_output=True, text=True, check=False
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "embedding     scratch" in result.stdout
     result = json.loads(output.read_text())
     assert list(result["runs"]) == ["embedding", "scratch"]
     for mode in ("embedding", "scratch"):
-        assert list(result["runs"][mode][0]) == ["20", "40"]
+        assert list(result["runs"][mode][0]) == ["20", "40"] and len(result["train_seconds"][mode]) == 1
         with np.load(tmp_path / "logs" / f"{mode}_seed0" / "evaluations.npz") as log:
             assert result["runs"][mode][0]["40"] == pytest.approx(float(log["results"][-1].mean()))
     assert result["settings"]["trained_tasks"] == known and result["settings"]["model"] == "multitask.zip"
