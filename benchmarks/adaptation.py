@@ -46,7 +46,7 @@ def run_mode(args: argparse.Namespace, mode: str, seed: int) -> tuple[dict[int, 
     """
     th.set_num_threads(args.threads)
     start = time.perf_counter()
-    trained = TDMPC2.load(args.model, device="cpu")
+    trained = TDMPC2.load(args.model, device="cpu", verbose=0)
     log_path = args.log_folder / f"{mode}_seed{seed}"
     evaluation = dict(n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(log_path), verbose=0)
     learning_starts = args.learning_starts if args.learning_starts is not None else trained.learning_starts_setting

@@ -80,7 +80,8 @@ def task_discount(task: TaskSpec) -> float:
             "its discount. Pass gamma=<float> to set the discount of every task explicitly."
         )
         length = DEFAULT_EPISODE_LENGTH
-    return discount_from_episode_length(length, high=0.99 if _is_mujoco_spec(gym.spec(task.name)) else 0.995)
+    spec = gym.registry.get(task.name)  # None for a task that is not a registered id
+    return discount_from_episode_length(length, high=0.99 if _is_mujoco_spec(spec) else 0.995)
 
 
 def env_id(env: VecEnv | None) -> str | None:

@@ -6,6 +6,7 @@ on the new tasks, by default the new embedding rows only.
 
 import copy
 import inspect
+import re
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -26,17 +27,15 @@ FINETUNE_MODES = ("embedding", "all")
 RENAMED_ARGUMENTS = {"policy": "policy_class", "stats_window_size": "_stats_window_size"}
 
 
-def known_tasks(model: "TDMPC2") -> list[TaskSpec]:
+def unnamed_tasks(action_masks: Sequence[Sequence[float]], obs_dim: int) -> list[TaskSpec]:
     """
-    :param model: a multitask TDMPC2
-    :return: the tasks it was trained on, in task-index order (a model saved before tasks were stored: "task <i>" with
-        the padded observation dimension and the action dimension of its mask)
+    The tasks of a multitask model saved before the tasks were stored with it (loading it with its env reads them):
+    "task <i>" with the padded observation dimension and the action dimension of its mask.
+
+    :param action_masks: the model's action masks (n_tasks, action_dim)
+    :param obs_dim: its padded observation dimension
     """
-    if model.tasks is not None:
-        return list(model.tasks)
-    assert model.action_masks is not None
-    obs_dim = int(model.observation_space["observation"].shape[0])  # type: ignore[index]
-    return [TaskSpec(f"task {index}", obs_dim, int(sum(mask)), None) for index, mask in enumerate(model.action_masks)]
+    return [TaskSpec(f"task {index}", obs_dim, int(sum(mask)), None) for index, mask in enumerate(action_masks)]
 
 
 def constructor_arguments(model: "TDMPC2") -> dict[str, Any]:
@@ -138,7 +137,7 @@ def adapted_model(
         )
     if finetune not in FINETUNE_MODES:
         raise ValueError(f"finetune={finetune!r}: use 'embedding' (the new task embeddings only) or 'all'.")
-    tasks = known_tasks(model)
+    tasks = list(model.tasks or [])
     seed = model.seed if seed is None else seed
     if isinstance(env, str) or (isinstance(env, Sequence) and all(isinstance(e, str) for e in env)):
         env = make_multitask_vec_env([env] if isinstance(env, str) else list(env), seed=seed, known_tasks=tasks)
@@ -153,7 +152,11 @@ def adapted_model(
     arguments.update(multitask=True, seed=seed)
     if learning_starts is not None:
         arguments["learning_starts"] = learning_starts
-    new = type(model)(env=env, **arguments)
+    with warnings.catch_warnings():
+        # the trained tasks keep the discounts they were trained with (below), whatever their stored time limits say
+        for task in tasks:
+            warnings.filterwarnings("ignore", message=f".*task {re.escape(task.name)} has no time limit", category=UserWarning)
+        new = type(model)(env=env, **arguments)
     if model.task_gammas is not None and new.task_gammas is not None:
         new.task_gammas[: len(tasks)] = model.task_gammas  # the trained tasks keep the discount they were trained with
         new.policy.planner_config = new.planner_config()

@@ -25,7 +25,8 @@ from sb3_tdmpc.common.env_util import (
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.common.prioritized import importance_weights
-from sb3_tdmpc.envs.multitask import TASK_KEY, TaskSpec, is_multitask_space
+from sb3_tdmpc.envs.multitask import OBSERVATION_KEY, TASK_KEY, TaskSpec, is_multitask_space
+from sb3_tdmpc.tdmpc2.adaptation import adapted_model, unnamed_tasks
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 
@@ -352,6 +353,8 @@ class TDMPC2(TDMPCBase):
         self.__dict__.setdefault("task_episodic", None)
         self.__dict__.setdefault("trainable", "all")
         super()._setup_model()
+        if self.multitask and self.tasks is None:
+            self.tasks = unnamed_tasks(self.action_masks, int(self.observation_space[OBSERVATION_KEY].shape[0]))  # type: ignore[arg-type,index]
         self.set_trainable(self.trainable)
         if self.compile:
             self.policy.world_model.compile()
@@ -412,8 +415,6 @@ class TDMPC2(TDMPCBase):
         :param progress_bar: as in ``learn``
         :return: the adapted model (``.env`` is the new task's env, ``.tasks`` the known tasks then the new ones)
         """
-        from sb3_tdmpc.tdmpc2.adaptation import adapted_model
-
         new = adapted_model(self, env, finetune, init_embedding, learning_starts, seed)
         return new.learn(
             total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name, progress_bar=progress_bar
