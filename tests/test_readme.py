@@ -119,6 +119,11 @@ def cut(command: str, output: Path) -> list[str] | None:
     if module == "benchmarks/planner_vs_prior.py":  # on a run of a README command before it
         tokens = set_flag(tokens, "--episodes", "1")
         return set_flag(tokens, "--output", str(output / "planner_vs_prior.json"))
+    if module == "benchmarks/adaptation.py":  # on the model of a README zoo command before it
+        cuts = {"--steps": "40", "--eval-freq": "20", "--eval-episodes": "1", "--seeds": "1", "--learning-starts": "20"}
+        for flag, value in cuts.items():
+            tokens = set_flag(tokens, flag, value)
+        return set_flag(tokens, "--output", str(output / "adaptation.json"))
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
             tokens = set_flag(tokens, flag, value)
