@@ -10,6 +10,10 @@ With ``--precisions float32 bfloat16``, TDMPC2 is trained once per precision (``
 ``<log-folder>/<precision>``) and the table has one column per precision; the other algorithms are trained once.
 
     python benchmarks/learning.py --algos tdmpc2 --precisions float32 bfloat16 --steps 4000 --eval-episodes 10
+
+The precisions train side by side (sharing ``--jobs``). More seeds can be added later, by another invocation with the
+same settings: ``--first-seed 1 --seeds 2 --merge <earlier results>.json`` trains seeds 1 and 2 and reports them
+together with the earlier file's runs (the settings, evaluation steps and labels must match; seeds must not repeat).
 """
 
 import argparse
@@ -18,6 +22,7 @@ import os
 import platform
 import shlex
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -57,11 +62,72 @@ def with_precision(train_args: str, precision: str) -> str:
     return shlex.join(tokens)
 
 
+# Settings that must agree for runs of two invocations to be one experiment.
+MERGE_KEYS = ("env", "algos", "steps", "eval_freq", "eval_episodes", "algo_args", "precisions")
+
+
+def load_results(path: Path) -> dict:
+    """
+    :param path: a results JSON file written by this benchmark
+    :return: its contents
+    :raises FileNotFoundError: when it does not exist; ValueError when it is not one of this benchmark's results
+    """
+    if not path.is_file():
+        raise FileNotFoundError(f"--merge {path}: no such results file.")
+    result = json.loads(path.read_text())
+    if not isinstance(result, dict) or "curves" not in result or "command" not in result:
+        raise ValueError(f"--merge {path}: not a results file of benchmarks/learning.py (no 'curves' and 'command').")
+    return result
+
+
+def merged(
+    curves: dict[str, compare.Curves], seeds: dict[str, list[int]], result: dict, args: argparse.Namespace, path: Path
+) -> tuple[dict[str, compare.Curves], dict[str, list[int]]]:
+    """
+    This invocation's curves with the runs of an earlier results file added (its seeds first).
+
+    :param curves: the curves so far, per label
+    :param seeds: the seed of each of their runs, per label
+    :param result: the earlier results (:func:`load_results`)
+    :param args: this invocation's arguments, which must match the earlier command's (``MERGE_KEYS``)
+    :param path: the earlier file, for the error messages
+    :return: the merged curves and seeds
+    :raises ValueError: for other settings, other labels or evaluation steps, or a seed present in both
+    """
+    command = result["command"]
+    for key in MERGE_KEYS:
+        ours, theirs = vars(args)[key], command.get(key)
+        if key == "algo_args":
+            ours, theirs = [list(pair) for pair in ours], [list(pair) for pair in theirs or []]
+        if ours != theirs:
+            raise ValueError(f"--merge {path}: it was made with {key}={theirs!r}, this run has {key}={ours!r}.")
+    if set(result["curves"]) != set(curves):
+        raise ValueError(f"--merge {path}: its curves are {sorted(result['curves'])}, this run's are {sorted(curves)}.")
+    out_curves, out_seeds = {}, {}
+    for label, earlier in result["curves"].items():
+        first = command.get("first_seed", 0)
+        earlier_seeds = earlier.get("seeds") or list(range(first, first + len(earlier["per_seed"])))
+        if set(earlier_seeds) & set(seeds[label]):
+            raise ValueError(
+                f"--merge {path}: {label} seeds {sorted(set(earlier_seeds) & set(seeds[label]))} are in both; "
+                "train other seeds with --first-seed."
+            )
+        if earlier["steps"] != curves[label].timesteps.tolist():
+            raise ValueError(
+                f"--merge {path}: {label} was evaluated at {earlier['steps']}, this run at {curves[label].timesteps.tolist()}."
+            )
+        scores = np.concatenate([np.asarray(earlier["per_seed"], dtype=float), curves[label].scores])
+        out_curves[label] = compare.Curves(label, curves[label].timesteps, scores)
+        out_seeds[label] = [*earlier_seeds, *seeds[label]]
+    return out_curves, out_seeds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
     parser.add_argument("--algos", nargs="+", default=["tdmpc2", "sac"])
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds FIRST..FIRST+N-1 (see --first-seed)")
+    parser.add_argument("--first-seed", type=int, default=0, help="first seed (0)")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--eval-episodes", type=int, default=5)
@@ -80,7 +146,17 @@ def main() -> None:
     )
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
+    parser.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="earlier results JSON files of the same benchmark (other seeds): their runs join this one's in the table",
+    )
     args = parser.parse_args()
+    if args.seeds < 1 or args.first_seed < 0:
+        parser.error(f"--seeds {args.seeds} --first-seed {args.first_seed}: need at least 1 seed, from seed 0 or later.")
+    earlier = [load_results(path) for path in args.merge]
 
     # (label, algos, log folder, extra flags per algo) of each group of runs
     groups = [("", args.algos, args.log_folder, dict(args.algo_args))]
@@ -94,18 +170,27 @@ def main() -> None:
 
     env_name = EnvironmentName(args.env)
     start = time.time()
-    runs: dict[str, list[Path]] = {}
-    for label, algos, log_folder, algo_args in groups:
+    # The groups (one per precision) train side by side, sharing the --jobs parallel runs (each in its own folder, so
+    # the zoo's run ids cannot race).
+    jobs_per_group = max(1, args.jobs // len(groups))
+
+    def group_args(log_folder: str, algos: list[str], algo_args: dict[str, str]) -> argparse.Namespace:
         compare_argv = ["--algos", *algos, "--env", args.env, "--seeds", str(args.seeds), "-n", str(args.steps)]
+        compare_argv += ["--first-seed", str(args.first_seed)]
         compare_argv += ["--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
-        compare_argv += ["--jobs", str(args.jobs), "-f", log_folder, "--verbose", "0"]
+        compare_argv += ["--jobs", str(jobs_per_group), "-f", log_folder, "--verbose", "0"]
         for algo, extra in algo_args.items():
             compare_argv += ["--algo-args", algo, extra]
-        compare_args = compare.parse_args(compare_argv)
-        group_runs = (
-            compare.latest_runs(compare_args, env_name) if args.plot_only else compare.train_all(compare_args, env_name)
-        )
-        runs |= {f"{algo}{label}": paths for algo, paths in group_runs.items()}
+        return compare.parse_args(compare_argv)
+
+    group_namespaces = [group_args(log_folder, algos, algo_args) for _, algos, log_folder, algo_args in groups]
+    find_runs = compare.latest_runs if args.plot_only else compare.train_all
+    with ThreadPoolExecutor(max_workers=len(groups)) as pool:
+        group_runs = list(pool.map(lambda namespace: find_runs(namespace, env_name), group_namespaces))
+    runs: dict[str, list[Path]] = {}
+    for (label, *_), paths_per_algo in zip(groups, group_runs, strict=True):
+        runs |= {f"{algo}{label}": paths for algo, paths in paths_per_algo.items()}
+    compare_args = group_namespaces[-1]
     wall_time_s = time.time() - start
     compare_folder = f"{args.log_folder}/compare"
     report_dir = Path(compare_folder) / f"{env_name}_{get_latest_run_id(compare_folder, env_name) + 1}"
@@ -114,6 +199,9 @@ def main() -> None:
     png_path, table_path = compare.write_report(compare_args, runs, env_name, report_dir)
 
     curves = {label: compare.load_curves(label, run_dirs, "reward") for label, run_dirs in runs.items()}
+    seeds = {label: list(range(args.first_seed, args.first_seed + len(run_dirs))) for label, run_dirs in runs.items()}
+    for path, result in zip(args.merge, earlier, strict=True):
+        curves, seeds = merged(curves, seeds, result, args, path)
     runs_per_algo = ", ".join(f"{algo}: {len(c.scores)} runs" for algo, c in curves.items())
     print(f"\n{args.env}: mean ± std over seeds ({runs_per_algo}) of the eval return", end=" ")
     print(f"({args.eval_episodes} episodes, deterministic)")
@@ -138,9 +226,15 @@ def main() -> None:
         "wall_time_s": wall_time_s,
         "training_time_s_per_run": run_times,
         "curves": {
-            algo: {"steps": c.timesteps.tolist(), "per_seed": c.scores.tolist(), "mean": np.mean(c.scores, 0).tolist()}
+            algo: {
+                "steps": c.timesteps.tolist(),
+                "seeds": seeds[algo],
+                "per_seed": c.scores.tolist(),
+                "mean": np.mean(c.scores, 0).tolist(),
+            }
             for algo, c in curves.items()
         },
+        "merged": [str(path) for path in args.merge],
         "runs": {algo: [str(path) for path in paths] for algo, paths in runs.items()},
     }
     output.write_text(json.dumps(result, indent=2))

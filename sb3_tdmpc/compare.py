@@ -86,6 +86,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--algos", nargs="+", default=["tdmpc2", "sac"], help="Algorithms to compare (zoo names)")
     parser.add_argument("--env", required=True, help="Environment id, e.g. dmc/walker-walk-v0")
     parser.add_argument("--seeds", type=int, default=3, help="Number of seeds per algorithm (seeds 0..N-1)")
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="First seed: the runs use seeds FIRST..FIRST+N-1 (more seeds later)"
+    )
     parser.add_argument("-n", "--n-timesteps", type=int, default=-1, help="Training steps (default: the yml's n_timesteps)")
     parser.add_argument("-f", "--log-folder", default="logs", help="The train command's log folder")
     parser.add_argument("--eval-freq", type=int, default=25000, help="Evaluate every n steps (train command flag)")
@@ -156,7 +159,8 @@ def train_all(args: argparse.Namespace, env_name: EnvironmentName) -> dict[str, 
 
     :return: the run folders of each algorithm
     """
-    jobs = [(algo, seed) for algo in args.algos for seed in range(args.seeds)]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    jobs = [(algo, seed) for algo in args.algos for seed in seeds]
     runs: dict[str, list[Path]] = {algo: [] for algo in args.algos}
     running: list[tuple[subprocess.Popen, list[str], Path]] = []
     start = time.time()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch as th
 import yaml
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -124,3 +125,86 @@ def test_adaptation_benchmark_compares_adapted_and_scratch_runs(tmp_path):
         with np.load(tmp_path / "logs" / f"{mode}_seed0" / "evaluations.npz") as log:
             assert result["runs"][mode][0]["40"] == pytest.approx(float(log["results"][-1].mean()))
     assert result["settings"]["trained_tasks"] == known and result["settings"]["model"] == "multitask.zip"
+
+
+def test_gemm_shapes_benchmark_times_every_shape_dtype_and_row_count(tmp_path):
+    output = tmp_path / "gemm.json"
+    arguments = ["--rows", "8", "24", "--shapes", "16x8", "18x8", "--calls", "2", "--repeats", "1", "--threads", "1"]
+    command = [sys.executable, "benchmarks/gemm_shapes.py", *arguments, "--dtypes", "float32", "--output", str(output)]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(output.read_text())
+    assert report["threads"] == 1
+    rows = [(row["shape"], row["rows"]) for row in report["results"]]
+    assert rows == [("16x8", 8), ("16x8", 24), ("18x8", 8), ("18x8", 24)]
+    for row in report["results"]:
+        assert row["dtype"] == "float32" and row["linear_us"] > 0 and row["halves_us"] > 0
+        in_dim, out_dim = (int(n) for n in row["shape"].split("x"))
+        assert row["linear_gflops"] == pytest.approx(2 * row["rows"] * in_dim * out_dim / row["linear_us"] / 1e3)
+    assert re.search(r"float32 +18x8 +24 ", result.stdout)
+
+
+def test_product_in_halves_equals_the_whole_product():
+    spec = importlib.util.spec_from_file_location("gemm_shapes", ROOT / "benchmarks" / "gemm_shapes.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(ROOT / "benchmarks"))  # it imports cpu_name from speed.py, as when run as a script
+    try:
+        spec.loader.exec_module(benchmark)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    x, weight = th.randn(7, 5, dtype=th.float64), th.randn(3, 5, dtype=th.float64)
+    th.testing.assert_close(benchmark.product_in_halves(x, weight), x @ weight.T)
+
+
+def load_learning_benchmark():
+    spec = importlib.util.spec_from_file_location("learning_benchmark", ROOT / "benchmarks" / "learning.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def learning_results(tmp_path, name: str, first_seed: int, per_seed: list[list[float]], **command) -> Path:
+    settings = dict(env="Pendulum-v1", algos=["tdmpc2"], steps=2000, eval_freq=1000, eval_episodes=10)
+    settings |= dict(algo_args=[["tdmpc2", "--num-threads 1"]], precisions=["float32"], first_seed=first_seed)
+    curve = {"steps": [1000, 2000], "per_seed": per_seed, "mean": np.mean(per_seed, 0).tolist()}
+    path = tmp_path / name
+    path.write_text(json.dumps({"command": settings | command, "curves": {"tdmpc2 float32": curve}}))
+    return path
+
+
+def test_learning_benchmark_merges_the_runs_of_earlier_results(tmp_path):
+    benchmark = load_learning_benchmark()
+    from sb3_tdmpc.compare import Curves
+
+    args = benchmark.argparse.Namespace(
+        env="Pendulum-v1",
+        algos=["tdmpc2"],
+        steps=2000,
+        eval_freq=1000,
+        eval_episodes=10,
+        algo_args=[["tdmpc2", "--num-threads 1"]],
+        precisions=["float32"],
+    )
+    ours = {"tdmpc2 float32": Curves("tdmpc2 float32", np.array([1000, 2000]), np.array([[-1300.0, -200.0]]))}
+    earlier = benchmark.load_results(learning_results(tmp_path, "a.json", 0, [[-1200.0, -150.0]]))
+    curves, seeds = benchmark.merged(ours, {"tdmpc2 float32": [1]}, earlier, args, Path("a.json"))
+    assert seeds == {"tdmpc2 float32": [0, 1]}
+    np.testing.assert_array_equal(curves["tdmpc2 float32"].scores, [[-1200.0, -150.0], [-1300.0, -200.0]])
+    np.testing.assert_array_equal(curves["tdmpc2 float32"].timesteps, [1000, 2000])
+
+    with pytest.raises(ValueError, match="seeds \\[1\\] are in both; train other seeds with --first-seed"):
+        benchmark.merged(
+            ours, {"tdmpc2 float32": [1]}, earlier | {"command": earlier["command"] | {"first_seed": 1}}, args, Path("a.json")
+        )
+    other_steps = benchmark.load_results(learning_results(tmp_path, "b.json", 0, [[-1.0, -2.0]], steps=3000))
+    with pytest.raises(ValueError, match="made with steps=3000, this run has steps=2000"):
+        benchmark.merged(ours, {"tdmpc2 float32": [1]}, other_steps, args, Path("b.json"))
+    other_evals = json.loads(json.dumps(earlier))
+    other_evals["curves"]["tdmpc2 float32"]["steps"] = [500, 2000]
+    with pytest.raises(ValueError, match="evaluated at \\[500, 2000\\], this run at \\[1000, 2000\\]"):
+        benchmark.merged(ours, {"tdmpc2 float32": [1]}, other_evals, args, Path("c.json"))
+    with pytest.raises(FileNotFoundError, match="no such results file"):
+        benchmark.load_results(tmp_path / "missing.json")
+    (tmp_path / "other.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(ValueError, match=r"not a results file of benchmarks/learning\.py"):
+        benchmark.load_results(tmp_path / "other.json")

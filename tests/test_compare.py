@@ -229,3 +229,33 @@ def test_multitask_runs_get_a_table_and_a_plot_per_task(tmp_path: Path):
     assert "20.0 [20.0, 20.0]" in swingup and "60.0 [60.0, 60.0]" in swingup and "160.0 [160.0, 160.0]" in swingup
     for task in ("cartpole-balance", "cartpole-swingup"):
         assert (tmp_path / "out" / f"learning_curves_{task}.png").is_file()
+
+
+def test_train_all_runs_the_seeds_from_first_seed(tmp_path: Path, monkeypatch):
+    from huggingface_sb3 import EnvironmentName
+
+    from sb3_tdmpc import compare
+
+    started = []
+
+    class FinishedRun:
+        """Stands in for a training process: writes the run folder the zoo would, at once."""
+
+        def __init__(self, command: list[str]):
+            algo, seed = command[command.index("--algo") + 1], int(command[command.index("--seed") + 1])
+            started.append((algo, seed))
+            write_zoo_run(tmp_path / "logs", algo, sum(a == algo for a, _ in started), [-1000.0], seed=seed)
+
+        def poll(self) -> int:
+            return 0
+
+        def wait(self) -> int:
+            return 0
+
+    monkeypatch.setattr(compare.subprocess, "Popen", FinishedRun)
+    flags = ["--algos", "sac", "--env", ENV_ID, "-f", str(tmp_path / "logs"), "--seeds", "2", "--first-seed", "3"]
+    args = compare.parse_args(flags)
+    runs = compare.train_all(args, EnvironmentName(ENV_ID))
+    assert started == [("sac", 3), ("sac", 4)]
+    assert [path.name for path in runs["sac"]] == [f"{ENV_ID}_1", f"{ENV_ID}_2"]
+    assert compare.parse_args(["--env", ENV_ID]).first_seed == 0
