@@ -62,8 +62,8 @@ def with_precision(train_args: str, precision: str) -> str:
     return shlex.join(tokens)
 
 
-# Settings that must agree for runs of two invocations to be one experiment.
-MERGE_KEYS = ("env", "algos", "steps", "eval_freq", "eval_episodes", "algo_args", "precisions")
+# Settings that must agree for runs of two invocations to be one experiment (the precisions may differ: each is a label).
+MERGE_KEYS = ("env", "algos", "steps", "eval_freq", "eval_episodes", "algo_args")
 
 
 def load_results(path: Path) -> dict:
@@ -84,7 +84,8 @@ def merged(
     curves: dict[str, compare.Curves], seeds: dict[str, list[int]], result: dict, args: argparse.Namespace, path: Path
 ) -> tuple[dict[str, compare.Curves], dict[str, list[int]]]:
     """
-    This invocation's curves with the runs of an earlier results file added (its seeds first).
+    This invocation's curves with the runs of an earlier results file added (its seeds first); a label (algorithm,
+    precision) only the earlier file has is kept as it is.
 
     :param curves: the curves so far, per label
     :param seeds: the seed of each of their runs, per label
@@ -92,7 +93,7 @@ def merged(
     :param args: this invocation's arguments, which must match the earlier command's (``MERGE_KEYS``)
     :param path: the earlier file, for the error messages
     :return: the merged curves and seeds
-    :raises ValueError: for other settings, other labels or evaluation steps, or a seed present in both
+    :raises ValueError: for other settings or evaluation steps, or a seed of a label present in both
     """
     command = result["command"]
     for key in MERGE_KEYS:
@@ -101,20 +102,22 @@ def merged(
             ours, theirs = [list(pair) for pair in ours], [list(pair) for pair in theirs or []]
         if ours != theirs:
             raise ValueError(f"--merge {path}: it was made with {key}={theirs!r}, this run has {key}={ours!r}.")
-    if set(result["curves"]) != set(curves):
-        raise ValueError(f"--merge {path}: its curves are {sorted(result['curves'])}, this run's are {sorted(curves)}.")
-    out_curves, out_seeds = {}, {}
+    steps = next(iter(curves.values())).timesteps.tolist()
+    for label, earlier in result["curves"].items():
+        if earlier["steps"] != steps:
+            raise ValueError(f"--merge {path}: {label} was evaluated at {earlier['steps']}, this run at {steps}.")
+    out_curves, out_seeds = dict(curves), dict(seeds)
     for label, earlier in result["curves"].items():
         first = command.get("first_seed", 0)
         earlier_seeds = earlier.get("seeds") or list(range(first, first + len(earlier["per_seed"])))
+        if label not in curves:  # e.g. a precision this invocation did not train
+            out_curves[label] = compare.Curves(label, np.asarray(earlier["steps"]), np.asarray(earlier["per_seed"], float))
+            out_seeds[label] = earlier_seeds
+            continue
         if set(earlier_seeds) & set(seeds[label]):
             raise ValueError(
                 f"--merge {path}: {label} seeds {sorted(set(earlier_seeds) & set(seeds[label]))} are in both; "
                 "train other seeds with --first-seed."
-            )
-        if earlier["steps"] != curves[label].timesteps.tolist():
-            raise ValueError(
-                f"--merge {path}: {label} was evaluated at {earlier['steps']}, this run at {curves[label].timesteps.tolist()}."
             )
         scores = np.concatenate([np.asarray(earlier["per_seed"], dtype=float), curves[label].scores])
         out_curves[label] = compare.Curves(label, curves[label].timesteps, scores)
@@ -216,7 +219,7 @@ def main() -> None:
         print(f"{algo}: {np.mean(times) / 60:.1f} min of training per run (monitor.csv)")
     if not args.plot_only:
         print(f"total wall time {wall_time_s / 60:.1f} min ({args.jobs} parallel runs)")
-    print(f"curves {png_path}, table {table_path}")
+    print(f"curves {png_path}, table {table_path}" + (" (this invocation's runs only)" if args.merge else ""))
 
     output = args.output or RESULTS_DIR / f"learning_{env_name}.json"
     output.parent.mkdir(parents=True, exist_ok=True)

@@ -191,6 +191,13 @@ def test_learning_benchmark_merges_the_runs_of_earlier_results(tmp_path):
     assert seeds == {"tdmpc2 float32": [0, 1]}
     np.testing.assert_array_equal(curves["tdmpc2 float32"].scores, [[-1200.0, -150.0], [-1300.0, -200.0]])
     np.testing.assert_array_equal(curves["tdmpc2 float32"].timesteps, [1000, 2000])
+    # a label only the earlier file has (a precision not trained this time) is kept
+    both = json.loads(json.dumps(earlier))
+    both["curves"]["tdmpc2 bfloat16"] = both["curves"]["tdmpc2 float32"] | {"per_seed": [[-1100.0, -140.0]]}
+    curves, seeds = benchmark.merged(ours, {"tdmpc2 float32": [1]}, both, args, Path("a.json"))
+    assert list(curves) == ["tdmpc2 float32", "tdmpc2 bfloat16"]
+    assert seeds == {"tdmpc2 float32": [0, 1], "tdmpc2 bfloat16": [0]}
+    np.testing.assert_array_equal(curves["tdmpc2 bfloat16"].scores, [[-1100.0, -140.0]])
 
     with pytest.raises(ValueError, match="seeds \\[1\\] are in both; train other seeds with --first-seed"):
         benchmark.merged(
