@@ -92,6 +92,20 @@ def with_algo_args_budgets(tokens: list[str]) -> list[str]:
     return tokens
 
 
+def cut_learning(tokens: list[str], module: str, output: Path) -> list[str]:
+    """A compare or learning-benchmark command with a cut budget."""
+    steps_flag = "-n" if module == "sb3_tdmpc.compare" else "--steps"
+    for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "20", "--eval-episodes": "1"}.items():
+        tokens = set_flag(tokens, flag, value)
+    tokens = with_algo_args_budgets(tokens)
+    if module == "sb3_tdmpc.compare":
+        return tokens
+    if "--merge" in tokens:  # more seeds of the README command before it: merged with its cut results
+        tokens = set_flag(tokens, "--merge", str(output / "learning.json"))
+        return set_flag(tokens, "--output", str(output / "learning_merged.json"))
+    return set_flag(tokens, "--output", str(output / "learning.json"))
+
+
 def cut(command: str, output: Path) -> list[str] | None:
     """The command with a cut budget, or None when it is not run here."""
     tokens = shlex.split(command)
@@ -111,11 +125,7 @@ def cut(command: str, output: Path) -> list[str] | None:
     if module == "sb3_tdmpc.enjoy":
         return set_flag(tokens, "-n", "20")
     if module in ("sb3_tdmpc.compare", "benchmarks/learning.py"):
-        steps_flag = "-n" if module == "sb3_tdmpc.compare" else "--steps"
-        for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "20", "--eval-episodes": "1"}.items():
-            tokens = set_flag(tokens, flag, value)
-        tokens = with_algo_args_budgets(tokens)
-        return set_flag(tokens, "--output", str(output / "learning.json")) if module == "benchmarks/learning.py" else tokens
+        return cut_learning(tokens, module, output)
     if module == "benchmarks/planner_vs_prior.py":  # on a run of a README command before it
         tokens = set_flag(tokens, "--episodes", "1")
         return set_flag(tokens, "--output", str(output / "planner_vs_prior.json"))
