@@ -16,22 +16,45 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from huggingface_sb3 import EnvironmentName
+from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.train import train
-from rl_zoo3.utils import get_latest_run_id
 
 from sb3_tdmpc.zoo import zoo_argv
 
 
-def run_summary(arguments: list[str], seconds: float) -> str | None:
+@contextmanager
+def recorded_run_folders() -> Iterator[list[Path]]:
+    """
+    Within this block, the run folder (``save_path``) of every zoo ``ExperimentManager`` created is recorded: the
+    folder of this run even when other runs write to the same log folder at the same time (the latest run id
+    would then name another run).
+    """
+    folders: list[Path] = []
+    original_init = ExperimentManager.__init__
+
+    def recording_init(self: ExperimentManager, *args, **kwargs) -> None:
+        original_init(self, *args, **kwargs)
+        folders.append(Path(self.save_path))
+
+    ExperimentManager.__init__ = recording_init  # type: ignore[method-assign]
+    try:
+        yield folders
+    finally:
+        ExperimentManager.__init__ = original_init  # type: ignore[method-assign]
+
+
+def run_summary(arguments: list[str], seconds: float, run: Path | None) -> str | None:
     """
     What a finished training run did and what to do with it.
 
     :param arguments: the completed zoo command line (with ``--algo``)
     :param seconds: wall time of the training
+    :param run: the run's folder (None: no run was set up)
     :return: the summary lines, or None when there is no run folder to report (e.g. ``-optimize``)
     """
     parser = argparse.ArgumentParser(add_help=False)
@@ -40,11 +63,7 @@ def run_summary(arguments: list[str], seconds: float) -> str | None:
     parser.add_argument("-f", "--log-folder", default="logs")
     parser.add_argument("-optimize", "--optimize-hyperparameters", action="store_true")
     known, _ = parser.parse_known_args(arguments)
-    env_name = EnvironmentName(known.env)
-    algo_folder = Path(known.log_folder) / known.algo
-    run_id = get_latest_run_id(str(algo_folder), env_name)
-    run = algo_folder / f"{env_name}_{run_id}"
-    if known.optimize_hyperparameters or run_id == 0 or not run.is_dir():
+    if known.optimize_hyperparameters or run is None or not run.is_dir():
         return None
     minutes, secs = divmod(round(seconds), 60)
     lines = [f"Trained {known.algo} on {known.env} in {minutes} min {secs} s."]
@@ -74,8 +93,9 @@ def main(argv: list[str] | None = None) -> None:
     arguments = zoo_argv(sys.argv[1:] if argv is None else argv)
     sys.argv = [sys.argv[0], *arguments]
     start = time.perf_counter()
-    train()
-    summary = run_summary(arguments, time.perf_counter() - start)
+    with recorded_run_folders() as folders:
+        train()
+    summary = run_summary(arguments, time.perf_counter() - start, folders[-1] if folders else None)
     if summary is not None:
         print(summary, flush=True)
 

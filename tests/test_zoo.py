@@ -238,6 +238,24 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     assert f"Model, evaluations and logs: {Path('logs', algo, 'Pendulum-v1_2')}" in result.stdout
 
 
+def test_summary_names_this_run_while_another_run_starts_in_the_same_folder(tmp_path: Path, monkeypatch, capsys):
+    from sb3_tdmpc import train as train_module
+
+    zoo_train = train_module.train
+
+    def train_then_another_run_starts() -> None:
+        zoo_train()
+        (tmp_path / "logs" / "sac" / "Pendulum-v1_2").mkdir()  # a parallel run's folder, the latest id now
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(train_module, "train", train_then_another_run_starts)
+    argv = ["--algo", "sac", "--env", "Pendulum-v1", "-f", "logs", "-n", "60", "--eval-freq", "60", "--eval-episodes", "1"]
+    train_module.main([*argv, *SAC_TINY])
+    summary = capsys.readouterr().out
+    assert f"Model, evaluations and logs: {Path('logs', 'sac', 'Pendulum-v1_1')}" in summary
+    assert "Last evaluation (step 60, 1 episodes)" in summary
+
+
 HAS_ROBOTICS = importlib.util.find_spec("gymnasium_robotics") is not None
 
 
