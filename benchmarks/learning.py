@@ -224,7 +224,7 @@ def main() -> None:
     output = args.output or RESULTS_DIR / f"learning_{env_name}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
     result = {
-        "command": vars(args) | {"output": str(output)},
+        "command": vars(args) | {"output": str(output), "merge": [str(path) for path in args.merge]},
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
         "wall_time_s": wall_time_s,
         "training_time_s_per_run": run_times,
