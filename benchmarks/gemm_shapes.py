@@ -26,7 +26,7 @@ import torch as th
 import torch.nn.functional as F
 
 from sb3_tdmpc.common.precision import DTYPES, native_bfloat16
-from speed import cpu_name
+from sb3_tdmpc.common.hardware import cpu_name
 
 DEFAULT_ROWS = [24, 256, 480, 488, 512, 768, 1024]
 DEFAULT_SHAPES = ["512x512", "518x512", "512x101", "384x384"]

@@ -30,9 +30,10 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from speed import OBS_DIM, cpu_name, make_env, synchronize
+from speed import OBS_DIM, make_env, synchronize
 
 from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.hardware import cpu_name
 from sb3_tdmpc.export import export_onnx, export_torchscript
 
 LABELS = {

@@ -18,19 +18,17 @@ together with the earlier file's runs (the settings, evaluation steps and labels
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import torch as th
 from huggingface_sb3 import EnvironmentName
 from rl_zoo3.utils import get_latest_run_id
 
 from sb3_tdmpc import compare
+from sb3_tdmpc.common.hardware import machine_summary
 
 RESULTS_DIR = Path(__file__).parent / "results"
 
@@ -80,8 +78,43 @@ def load_results(path: Path) -> dict:
     return result
 
 
+def check_settings(result: dict, args: argparse.Namespace, path: Path, auto_precision: str) -> None:
+    """
+    Whether the runs of an earlier results file and this invocation's can be one experiment (checked before training,
+    and again when merging).
+
+    :param result: the earlier results (:func:`load_results`)
+    :param args: this invocation's arguments, which must match the earlier command's (``MERGE_KEYS``)
+    :param path: the earlier file, for the error messages
+    :param auto_precision: what ``precision="auto"`` computes in on this machine ("float32" or "bfloat16"): runs of
+        an "auto" label only join earlier ones that computed in the same precision
+    :raises ValueError: for other settings, or "auto" runs of both that computed in different precisions (or an
+        earlier file that does not say which)
+    """
+    command = result["command"]
+    for key in MERGE_KEYS:
+        ours, theirs = vars(args)[key], command.get(key)
+        if key == "algo_args":
+            ours, theirs = [list(pair) for pair in ours], [list(pair) for pair in theirs or []]
+        if ours != theirs:
+            raise ValueError(f"--merge {path}: it was made with {key}={theirs!r}, this run has {key}={ours!r}.")
+    trains_auto = "auto" in (args.precisions or []) and "tdmpc2" in args.algos
+    theirs_auto = result.get("machine", {}).get("auto_precision")
+    if trains_auto and "tdmpc2 auto" in result["curves"] and theirs_auto != auto_precision:
+        made = f"computed in {theirs_auto}" if theirs_auto else "do not record what 'auto' computed in"
+        raise ValueError(
+            f"--merge {path}: its tdmpc2 auto runs {made}, this machine's 'auto' is {auto_precision}; merge runs of "
+            "the same kind of machine, or train with an explicit --precisions float32 or bfloat16."
+        )
+
+
 def merged(
-    curves: dict[str, compare.Curves], seeds: dict[str, list[int]], result: dict, args: argparse.Namespace, path: Path
+    curves: dict[str, compare.Curves],
+    seeds: dict[str, list[int]],
+    result: dict,
+    args: argparse.Namespace,
+    path: Path,
+    auto_precision: str,
 ) -> tuple[dict[str, compare.Curves], dict[str, list[int]]]:
     """
     This invocation's curves with the runs of an earlier results file added (its seeds first); a label (algorithm,
@@ -92,16 +125,13 @@ def merged(
     :param result: the earlier results (:func:`load_results`)
     :param args: this invocation's arguments, which must match the earlier command's (``MERGE_KEYS``)
     :param path: the earlier file, for the error messages
+    :param auto_precision: what ``precision="auto"`` computes in on this machine (see :func:`check_settings`)
     :return: the merged curves and seeds
-    :raises ValueError: for other settings or evaluation steps, or a seed of a label present in both
+    :raises ValueError: for other settings (:func:`check_settings`) or evaluation steps, or a seed of a label present
+        in both
     """
+    check_settings(result, args, path, auto_precision)
     command = result["command"]
-    for key in MERGE_KEYS:
-        ours, theirs = vars(args)[key], command.get(key)
-        if key == "algo_args":
-            ours, theirs = [list(pair) for pair in ours], [list(pair) for pair in theirs or []]
-        if ours != theirs:
-            raise ValueError(f"--merge {path}: it was made with {key}={theirs!r}, this run has {key}={ours!r}.")
     steps = next(iter(curves.values())).timesteps.tolist()
     for label, earlier in result["curves"].items():
         if earlier["steps"] != steps:
@@ -160,6 +190,9 @@ def main() -> None:
     if args.seeds < 1 or args.first_seed < 0:
         parser.error(f"--seeds {args.seeds} --first-seed {args.first_seed}: need at least 1 seed, from seed 0 or later.")
     earlier = [load_results(path) for path in args.merge]
+    machine = machine_summary()  # the zoo trains on its default device
+    for path, result in zip(args.merge, earlier, strict=True):
+        check_settings(result, args, path, machine["auto_precision"])
 
     # (label, algos, log folder, extra flags per algo) of each group of runs
     groups = [("", args.algos, args.log_folder, dict(args.algo_args))]
@@ -204,7 +237,7 @@ def main() -> None:
     curves = {label: compare.load_curves(label, run_dirs, "reward") for label, run_dirs in runs.items()}
     seeds = {label: list(range(args.first_seed, args.first_seed + len(run_dirs))) for label, run_dirs in runs.items()}
     for path, result in zip(args.merge, earlier, strict=True):
-        curves, seeds = merged(curves, seeds, result, args, path)
+        curves, seeds = merged(curves, seeds, result, args, path, machine["auto_precision"])
     runs_per_algo = ", ".join(f"{algo}: {len(c.scores)} runs" for algo, c in curves.items())
     print(f"\n{args.env}: mean ± std over seeds ({runs_per_algo}) of the eval return", end=" ")
     print(f"({args.eval_episodes} episodes, deterministic)")
@@ -225,7 +258,7 @@ def main() -> None:
     output.parent.mkdir(parents=True, exist_ok=True)
     result = {
         "command": vars(args) | {"output": str(output), "merge": [str(path) for path in args.merge]},
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
+        "machine": machine,
         "wall_time_s": wall_time_s,
         "training_time_s_per_run": run_times,
         "curves": {

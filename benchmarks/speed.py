@@ -32,7 +32,6 @@ import itertools
 import json
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -47,6 +46,7 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.hardware import cpu_name
 from sb3_tdmpc.common.precision import DTYPES, native_bfloat16
 
 OBS_DIM, ACTION_DIM = 17, 6
@@ -71,16 +71,6 @@ def make_env() -> tuple[gym.Env, str]:
         return gym.make("HalfCheetah-v5"), "HalfCheetah-v5"
     except Exception:  # MuJoCo missing
         return gym.wrappers.TimeLimit(HalfCheetahShapes(), 1000), "HalfCheetah-v5 shapes (stand-in env, no MuJoCo)"
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def synchronize(device: th.device) -> None:

@@ -20,6 +20,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common import precision as precision_module
 from sb3_tdmpc.common.precision import native_bfloat16
 from tests.conftest import small_kwargs
 
@@ -147,11 +148,7 @@ def test_gemm_shapes_benchmark_times_every_shape_dtype_and_row_count(tmp_path):
 def test_product_in_halves_equals_the_whole_product():
     spec = importlib.util.spec_from_file_location("gemm_shapes", ROOT / "benchmarks" / "gemm_shapes.py")
     benchmark = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(ROOT / "benchmarks"))  # it imports cpu_name from speed.py, as when run as a script
-    try:
-        spec.loader.exec_module(benchmark)
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+    spec.loader.exec_module(benchmark)
     x, weight = th.randn(7, 5, dtype=th.float64), th.randn(3, 5, dtype=th.float64)
     th.testing.assert_close(benchmark.product_in_halves(x, weight), x @ weight.T)
 
@@ -187,31 +184,54 @@ def test_learning_benchmark_merges_the_runs_of_earlier_results(tmp_path):
     )
     ours = {"tdmpc2 float32": Curves("tdmpc2 float32", np.array([1000, 2000]), np.array([[-1300.0, -200.0]]))}
     earlier = benchmark.load_results(learning_results(tmp_path, "a.json", 0, [[-1200.0, -150.0]]))
-    curves, seeds = benchmark.merged(ours, {"tdmpc2 float32": [1]}, earlier, args, Path("a.json"))
+    curves, seeds = benchmark.merged(ours, {"tdmpc2 float32": [1]}, earlier, args, Path("a.json"), "float32")
     assert seeds == {"tdmpc2 float32": [0, 1]}
     np.testing.assert_array_equal(curves["tdmpc2 float32"].scores, [[-1200.0, -150.0], [-1300.0, -200.0]])
     np.testing.assert_array_equal(curves["tdmpc2 float32"].timesteps, [1000, 2000])
     # a label only the earlier file has (a precision not trained this time) is kept
     both = json.loads(json.dumps(earlier))
     both["curves"]["tdmpc2 bfloat16"] = both["curves"]["tdmpc2 float32"] | {"per_seed": [[-1100.0, -140.0]]}
-    curves, seeds = benchmark.merged(ours, {"tdmpc2 float32": [1]}, both, args, Path("a.json"))
+    curves, seeds = benchmark.merged(ours, {"tdmpc2 float32": [1]}, both, args, Path("a.json"), "float32")
     assert list(curves) == ["tdmpc2 float32", "tdmpc2 bfloat16"]
     assert seeds == {"tdmpc2 float32": [0, 1], "tdmpc2 bfloat16": [0]}
     np.testing.assert_array_equal(curves["tdmpc2 bfloat16"].scores, [[-1100.0, -140.0]])
 
     with pytest.raises(ValueError, match="seeds \\[1\\] are in both; train other seeds with --first-seed"):
-        benchmark.merged(
-            ours, {"tdmpc2 float32": [1]}, earlier | {"command": earlier["command"] | {"first_seed": 1}}, args, Path("a.json")
-        )
+        shifted = earlier | {"command": earlier["command"] | {"first_seed": 1}}
+        benchmark.merged(ours, {"tdmpc2 float32": [1]}, shifted, args, Path("a.json"), "float32")
     other_steps = benchmark.load_results(learning_results(tmp_path, "b.json", 0, [[-1.0, -2.0]], steps=3000))
     with pytest.raises(ValueError, match="made with steps=3000, this run has steps=2000"):
-        benchmark.merged(ours, {"tdmpc2 float32": [1]}, other_steps, args, Path("b.json"))
+        benchmark.merged(ours, {"tdmpc2 float32": [1]}, other_steps, args, Path("b.json"), "float32")
     other_evals = json.loads(json.dumps(earlier))
     other_evals["curves"]["tdmpc2 float32"]["steps"] = [500, 2000]
     with pytest.raises(ValueError, match="evaluated at \\[500, 2000\\], this run at \\[1000, 2000\\]"):
-        benchmark.merged(ours, {"tdmpc2 float32": [1]}, other_evals, args, Path("c.json"))
+        benchmark.merged(ours, {"tdmpc2 float32": [1]}, other_evals, args, Path("c.json"), "float32")
+    # "auto" runs join only runs that computed in the same precision (a bfloat16 machine's auto runs are not float32's)
+    auto_args = benchmark.argparse.Namespace(**vars(args) | {"precisions": ["auto"]})
+    auto_ours = {"tdmpc2 auto": ours["tdmpc2 float32"]}
+    auto_earlier = json.loads(json.dumps(earlier))
+    auto_earlier["curves"] = {"tdmpc2 auto": auto_earlier["curves"]["tdmpc2 float32"]}
+    auto_earlier["machine"] = {"auto_precision": "bfloat16"}
+    curves, seeds = benchmark.merged(auto_ours, {"tdmpc2 auto": [1]}, auto_earlier, auto_args, Path("d.json"), "bfloat16")
+    assert seeds == {"tdmpc2 auto": [0, 1]}
+    with pytest.raises(ValueError, match="tdmpc2 auto runs computed in bfloat16, this machine's 'auto' is float32"):
+        benchmark.check_settings(auto_earlier, auto_args, Path("d.json"), "float32")
+    del auto_earlier["machine"]
+    with pytest.raises(ValueError, match="do not record what 'auto' computed in"):
+        benchmark.merged(auto_ours, {"tdmpc2 auto": [1]}, auto_earlier, auto_args, Path("d.json"), "float32")
     with pytest.raises(FileNotFoundError, match="no such results file"):
         benchmark.load_results(tmp_path / "missing.json")
     (tmp_path / "other.json").write_text(json.dumps({"rows": []}))
     with pytest.raises(ValueError, match=r"not a results file of benchmarks/learning\.py"):
         benchmark.load_results(tmp_path / "other.json")
+
+
+def test_machine_summary_says_what_auto_precision_computes_in(monkeypatch):
+    from sb3_tdmpc.common import hardware
+
+    for native, expected in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(precision_module, "native_bfloat16", lambda device, native=native: native)
+        monkeypatch.setattr(hardware, "native_bfloat16", lambda device, native=native: native)
+        summary = hardware.machine_summary("cpu")
+        assert summary["auto_precision"] == expected and summary["native_bfloat16"] is native
+        assert summary["device"] == "cpu" and summary["cpus"] == os.cpu_count() and summary["cpu"]
