@@ -1,6 +1,7 @@
 """
 The README runs as written: every Python block and every command of its bash blocks, in order, in a copy of the
-repository, with the training budgets cut (fewer steps, seeds and evaluation episodes; nothing else changed).
+repository, with the training budgets cut (fewer steps, seeds and evaluation episodes; nothing else changed, except
+that a benchmark's bfloat16 runs are left out on a machine without native bfloat16, which refuses them).
 Install lines (CI installs the package) and the test command itself are skipped.
 """
 
@@ -13,6 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from stable_baselines3.common.utils import get_device
+
+from sb3_tdmpc.common.precision import native_bfloat16
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -92,8 +96,22 @@ def with_algo_args_budgets(tokens: list[str]) -> list[str]:
     return tokens
 
 
+def without_emulated_bfloat16(tokens: list[str]) -> list[str]:
+    """
+    On a machine without native bfloat16 (where ``precision="bfloat16"`` is refused), a benchmark's ``--precisions``
+    without bfloat16 (float32 where it was the only one): the rest of the command (groups, merges) still runs.
+    """
+    if "--precisions" not in tokens or native_bfloat16(get_device("auto")):
+        return tokens
+    start = tokens.index("--precisions") + 1
+    end = next((i for i in range(start, len(tokens)) if tokens[i].startswith("-")), len(tokens))
+    kept = [precision for precision in tokens[start:end] if precision != "bfloat16"] or ["float32"]
+    return [*tokens[:start], *kept, *tokens[end:]]
+
+
 def cut_learning(tokens: list[str], module: str, output: Path) -> list[str]:
     """A compare or learning-benchmark command with a cut budget."""
+    tokens = without_emulated_bfloat16(tokens)
     steps_flag = "-n" if module == "sb3_tdmpc.compare" else "--steps"
     for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "20", "--eval-episodes": "1"}.items():
         tokens = set_flag(tokens, flag, value)
