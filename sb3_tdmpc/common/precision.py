@@ -42,7 +42,8 @@ def native_bfloat16(device: th.device | str) -> bool:
 
     :param device: a torch device
     :return: True for CUDA devices of compute capability >= 8.0 (Ampere and newer) and CPUs with AMX-BF16 or
-        AVX512-BF16 (as detected by torch); False otherwise (other CPUs emulate bfloat16, several times slower)
+        AVX512-BF16 (as detected by torch); False otherwise (other CPUs emulate bfloat16: on an AVX2-only AMD EPYC
+        a 1024^3 bfloat16 product ran about 50x slower than the float32 one)
     """
     device = th.device(device)
     if device.type == "cuda":
