@@ -34,8 +34,9 @@ PYTHON_CUTS = {
 }
 # Training flags of the zoo-style commands -> cut values (added when missing).
 TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
-# Added to the -params of tdmpc2 and tdmpc runs (the zoo keeps only the last -params): a short seed phase, small batches
-# and a small planner, so that evaluations of 500- or 1000-step episodes take seconds.
+# Added to the end of the -params of tdmpc2 and tdmpc runs (the zoo keeps only the last -params, and in it the last value
+# of a setting): a short seed phase, small batches and a small planner, so that evaluations of 500- or 1000-step
+# episodes take seconds.
 BUDGETS = {
     "tdmpc2": "learning_starts:20 batch_size:32 num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1",
     "tdmpc": "learning_starts:20 batch_size:32 num_samples:32 num_elites:8 iterations:1",
@@ -68,10 +69,15 @@ def set_flag(tokens: list[str], flag: str, value: str) -> list[str]:
 
 
 def with_budget(tokens: list[str], algo: str) -> list[str]:
-    """Add the algorithm's budget to the command's -params (a zoo train command)."""
+    """
+    Add the algorithm's budget to the end of the command's -params (a zoo train command), so that it overrides the
+    command's own values of the same settings (a README command's planner of 256 samples x 3 iterations would
+    otherwise make every cut evaluation take seconds per episode).
+    """
     if "-params" in tokens:
-        index = tokens.index("-params") + 1
-        return [*tokens[:index], *BUDGETS[algo].split(), *tokens[index:]]
+        start = tokens.index("-params") + 1
+        end = next((i for i in range(start, len(tokens)) if tokens[i].startswith("-")), len(tokens))
+        return [*tokens[:end], *BUDGETS[algo].split(), *tokens[end:]]
     return [*tokens, "-params", *BUDGETS[algo].split()]
 
 
