@@ -1,4 +1,9 @@
-"""Shared settings of the test suite: a tiny TD-MPC2 and TD-MPC so that every test runs in seconds on a CPU."""
+"""
+Shared settings of the test suite: a tiny TD-MPC2 and TD-MPC so that every test runs in seconds on a CPU; with
+pytest-xdist (``-n auto``), the cores shared among the workers and the longest tests started first.
+"""
+
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -7,6 +12,32 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_tdmpc.common.buffers import SequenceReplayBufferSamples
+
+# Tests that take minutes on a 2-core machine (the README's commands and Python blocks, the device-check dry run):
+# collected first, so that a pytest-xdist worker starts on them while the others share out the short ones.
+LONGEST_FIRST = ("tests/test_readme.py::", "tests/test_benchmarks.py::test_device_check_dry_run_on_cpu")
+
+
+def threads_per_worker() -> int | None:
+    """
+    Torch threads of one pytest-xdist worker: the machine's cores shared out among the workers (None outside xdist).
+    Several workers each with torch's default of one thread per core oversubscribe the cores, and OpenMP's spinning
+    threads then make small products many times slower.
+    """
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers < 1:
+        return None
+    return max(1, (os.cpu_count() or 1) // workers)
+
+
+if (_threads := threads_per_worker()) is not None:
+    os.environ["OMP_NUM_THREADS"] = str(_threads)  # for the commands and benchmarks the tests start as subprocesses
+    th.set_num_threads(_threads)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the longest tests first (see ``LONGEST_FIRST``); the others keep their order."""
+    items.sort(key=lambda item: not item.nodeid.startswith(LONGEST_FIRST))
 
 # A tiny model and planner; the published defaults are for users, not for a 2-core CI machine.
 SMALL_KWARGS = dict(

@@ -199,7 +199,7 @@ def test_python_blocks_run(workdir):
 
 def test_commands_run(workdir, tmp_path):
     listed = commands()
-    assert any("sb3_tdmpc.train" in command for command in listed) and "python -m pytest tests" in listed
+    assert any("sb3_tdmpc.train" in command for command in listed) and "python -m pytest tests -n auto" in listed
     for command in listed:
         args = cut(command, tmp_path)
         if args is not None:
