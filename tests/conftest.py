@@ -39,6 +39,7 @@ def pytest_collection_modifyitems(config, items):
     """Run the longest tests first (see ``LONGEST_FIRST``); the others keep their order."""
     items.sort(key=lambda item: not item.nodeid.startswith(LONGEST_FIRST))
 
+
 # A tiny model and planner; the published defaults are for users, not for a 2-core CI machine.
 SMALL_KWARGS = dict(
     policy_kwargs=dict(model_size=1, latent_dim=16, mlp_dim=32, enc_dim=32, num_q=2),
