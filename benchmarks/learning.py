@@ -29,6 +29,7 @@ from rl_zoo3.utils import get_latest_run_id
 
 from sb3_tdmpc import compare
 from sb3_tdmpc.common.hardware import machine_summary
+from sb3_tdmpc.common.precision import PRECISIONS
 
 RESULTS_DIR = Path(__file__).parent / "results"
 
@@ -174,9 +175,7 @@ def main() -> None:
         metavar=("ALGO", "ARGS"),
         help='extra train flags of one algorithm, e.g. tdmpc2 "-params policy_kwargs:dict(model_size=1)"',
     )
-    parser.add_argument(
-        "--precisions", nargs="+", choices=["float32", "bfloat16", "auto"], help="train tdmpc2 once per precision"
-    )
+    parser.add_argument("--precisions", nargs="+", choices=list(PRECISIONS), help="train tdmpc2 once per precision")
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
     parser.add_argument(

@@ -47,7 +47,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.hardware import cpu_name
-from sb3_tdmpc.common.precision import DTYPES, native_bfloat16
+from sb3_tdmpc.common.precision import PRODUCT_FORMATS, native_bfloat16
 
 OBS_DIM, ACTION_DIM = 17, 6
 
@@ -276,7 +276,8 @@ def print_table(report: dict[str, Any]) -> None:
         f"{'time ms':>9} {'GFLOP':>6} {'official':>8} {'fp32 GF/s':>9} {'bf16 GF/s':>9} {'ratio':>6} "
         f"{'vs fp32 floor':>13} {'vs bf16 floor':>13}"
     )
-    header = f"{'size':>4} {'precision':<9} {'what':<14} {columns}"
+    width = max(9, *(len(p) for result in report["sizes"].values() for p in result["precisions"]))
+    header = f"{'size':>4} {'precision':<{width}} {'what':<14} {columns}"
     print(header)
     print("-" * len(header))
     labels = {"predict_1": "predict 1 env", "predict_8": "predict 8 envs", "update": "update", "learn_step": "learn step"}
@@ -288,7 +289,7 @@ def print_table(report: dict[str, Any]) -> None:
                 bf16_gflops = f"{row['bf16_throughput_gflops']:>9.0f}" if "bf16_throughput_gflops" in row else f"{'-':>9}"
                 bf16_ratio = f"{row['ratio_vs_official_bf16']:>13.2f}" if "ratio_vs_official_bf16" in row else f"{'-':>13}"
                 print(
-                    f"{size:>4} {precision:<9} {label:<14} {row['median_ms']:>9.1f} {row['flops'] / 1e9:>6.1f} "
+                    f"{size:>4} {precision:<{width}} {label:<14} {row['median_ms']:>9.1f} {row['flops'] / 1e9:>6.1f} "
                     f"{row['official_flops'] / 1e9:>8.1f} {row['throughput_gflops']:>9.0f} {bf16_gflops} "
                     f"{row['ratio']:>6.2f} {row['ratio_vs_official']:>13.2f} {bf16_ratio}{extra}"
                 )
@@ -307,7 +308,7 @@ def main() -> None:
     parser.add_argument(
         "--precisions",
         nargs="+",
-        choices=list(DTYPES),
+        choices=list(PRODUCT_FORMATS),
         default=None,
         help="default: float32, and bfloat16 where the device multiplies it natively",
     )

@@ -156,23 +156,25 @@ def test_bfloat16_value_estimates_close_to_float32(trained_model):
     assert (low - reference).abs().mean() < 0.01 * reference.abs().mean()
 
 
+def _gradients(model: TDMPC2, obs: th.Tensor, actions: th.Tensor) -> list[th.Tensor]:
+    """The world model's parameter gradients of a loss on the latent, reward and Q heads."""
+    wm = model.policy.world_model
+    wm.zero_grad(set_to_none=True)
+    z = wm.encode(obs)
+    loss = F.mse_loss(wm.next(z, actions), z.detach().flip(0)) + wm.reward(z, actions).logsumexp(-1).mean()
+    loss = loss + wm.Q(z, actions, "all").logsumexp(-1).mean()
+    loss.backward()
+    return [p.grad.detach().clone() for p in wm.world_model_parameters() if p.grad is not None]
+
+
 def test_bfloat16_gradients_close_to_float32(trained_model):
     th.manual_seed(2)
     wm = trained_model.policy.world_model
     obs, actions = th.randn(128, 3), th.rand(128, 1) * 2 - 1
-
-    def gradients() -> list[th.Tensor]:
-        wm.zero_grad(set_to_none=True)
-        z = wm.encode(obs)
-        loss = F.mse_loss(wm.next(z, actions), z.detach().flip(0)) + wm.reward(z, actions).logsumexp(-1).mean()
-        loss = loss + wm.Q(z, actions, "all").logsumexp(-1).mean()
-        loss.backward()
-        return [p.grad.detach().clone() for p in wm.world_model_parameters() if p.grad is not None]
-
-    reference = gradients()
+    reference = _gradients(trained_model, obs, actions)
     wm.set_precision("bfloat16")
     try:
-        low = gradients()
+        low = _gradients(trained_model, obs, actions)
     finally:
         wm.set_precision("float32")
     assert len(low) == len(reference)
@@ -262,3 +264,77 @@ def test_pixel_encoder_in_bfloat16():
     low = encoder(images)
     assert low.dtype == th.float32
     assert (low - reference).abs().mean() < 0.01 * reference.abs().mean()
+
+
+def test_simulated_bfloat16_layers_round_as_the_bfloat16_kernels():
+    th.manual_seed(3)
+    x = th.randn(128, 96, requires_grad=True)
+    z, a = th.randn(8, 1, 90), th.randn(8, 5, 6)
+    layers = nn.ModuleList([Linear(96, 64), EnsembleLinear(3, 96, 64), Conv2d(3, 8, 3), Linear(96, 64)])
+    images = th.randn(2, 3, 12, 12)
+
+    def run(dtype: th.dtype, simulated: bool) -> list[th.Tensor]:
+        set_matmul_dtype(layers, dtype, simulated)
+        layers.zero_grad(set_to_none=True)
+        x.grad = None
+        linear, ensemble, conv, cat_linear = layers
+        outputs = [linear(x), ensemble(x), conv(images), ensemble((x[:, :90], x[:, 90:])), linear_on_cat(cat_linear, z, a)]
+        sum(out.sin().sum() for out in outputs).backward()
+        named = [("outputs", out.detach()) for out in outputs] + [("x.grad", x.grad)]
+        return named + [(f"{name}.grad", p.grad) for name, p in layers.named_parameters()]
+
+    real, simulated, single = run(th.bfloat16, False), run(th.bfloat16, True), run(th.float32, False)
+    assert not any(layer.simulated for layer in layers)  # float32 switched the simulation off again
+    for (name, r), (_, s), (_, f) in zip(real, simulated, single, strict=True):
+        assert s.dtype == th.float32, name
+        # the same rounded numbers: only a sum that lands next to a rounding boundary (float32 sums in another
+        # order) differs, by an ulp; without the rounding of the members' input gradients, 53 % of x.grad differed.
+        # PyTorch's bfloat16 convolution on a CPU without bfloat16 units rounds partial sums of its weight gradient
+        # (26 % of them an ulp off a float32 sum rounded once), so that gradient is only held to the ulp.
+        assert (r != s).float().mean() < (0.5 if name == "2.weight.grad" else 0.01), name
+        assert (r - s).abs().max() <= 2 * th.finfo(th.bfloat16).eps * r.abs().max(), name
+        # float32 differs from both almost everywhere: a simulation that forgot a rounding fails here
+        assert (s != f).float().mean() > 0.5, name
+
+
+def test_simulated_bfloat16_world_model_matches_bfloat16(trained_model):
+    th.manual_seed(4)
+    obs, actions = th.randn(256, 3), th.rand(256, 1) * 2 - 1
+    wm = trained_model.policy.world_model
+    outputs, gradients = {}, {}
+    try:
+        for precision in ("float32", "bfloat16", "bfloat16-simulated"):
+            wm.set_precision(precision)
+            outputs[precision] = _outputs(trained_model, obs, actions)
+            gradients[precision] = _gradients(trained_model, obs, actions)
+    finally:
+        wm.set_precision("float32")
+    for name, reference in outputs["float32"].items():
+        real, simulated = outputs["bfloat16"][name], outputs["bfloat16-simulated"][name]
+        # a few rounding boundaries apart (measured: <= 6e-4 of bfloat16's distance to float32)
+        assert (simulated - real).abs().mean() <= 0.01 * (real - reference).abs().mean(), name
+    distances = [
+        ((s - r).norm() / (r - f).norm()).item()
+        for f, r, s in zip(gradients["float32"], gradients["bfloat16"], gradients["bfloat16-simulated"], strict=True)
+        if f.norm() > 1e-6
+    ]
+    # measured: median 0.005, largest 0.1 of bfloat16's distance to float32 (a missing rounding gives ~1)
+    assert distances and np.median(distances) < 0.03 and max(distances) < 0.3, distances
+
+
+def test_simulated_bfloat16_is_allowed_everywhere_and_saved(monkeypatch, tmp_path):
+    monkeypatch.setattr(precision_module, "native_bfloat16", lambda device: False)
+    assert resolve_precision("bfloat16-simulated", "cpu") == "bfloat16-simulated"
+    with pytest.raises(ValueError, match="bfloat16-simulated"):
+        resolve_precision("bfloat16", "cpu")  # the error names the way to measure bfloat16 here
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", precision="bfloat16-simulated", seed=0, **small_kwargs())
+    model.learn(60)
+    layers = [m for m in model.policy.world_model.modules() if isinstance(m, Linear | EnsembleLinear)]
+    assert layers and all(m.matmul_dtype == th.bfloat16 and m.simulated for m in layers)
+    actions, _ = model.predict(np.zeros((2, 3), np.float32), deterministic=True)
+    assert actions.dtype == np.float32 and np.all(np.abs(actions) <= 2.0)
+    model.save(tmp_path / "simulated")
+    loaded = TDMPC2.load(tmp_path / "simulated")
+    assert loaded.precision == loaded.policy.precision == "bfloat16-simulated"
+    loaded.set_precision("float32")
+    assert not any(m.simulated for m in loaded.policy.world_model.modules() if isinstance(m, Linear | EnsembleLinear))

@@ -79,7 +79,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         replay buffer stores windows of this length)
     :param mpc: act by planning (True), or with the world model's policy alone (False): see :meth:`predict` and
         :meth:`_exploration_action`
-    :param precision: dtype of the matrix products: "float32", "bfloat16" or "auto" (see
+    :param precision: dtype of the matrix products: "float32", "bfloat16", "bfloat16-simulated" or "auto" (see
         :mod:`~sb3_tdmpc.common.precision`)
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
     :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space)
@@ -317,7 +317,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         """
         Change the dtype of the matrix products of a built model (weights and optimizer states are float32 either way).
 
-        :param precision: "float32", "bfloat16" or "auto"
+        :param precision: "float32", "bfloat16", "bfloat16-simulated" or "auto"
         """
         self.policy.set_precision(resolve_precision(precision, self.device))
         self.precision = precision

@@ -10,7 +10,7 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_tdmpc.common.precision import cast_weight
+from sb3_tdmpc.common.precision import cast_weight, from_product, round_gradient, to_product
 
 # Speed notes (CPU, eager PyTorch). ``F.mish`` and ``F.softmax`` over groups of 8 cost as much as the matmuls of the
 # world model: the first evaluates log1p/tanh per element, the second runs one short reduction per group. ``mish``
@@ -195,7 +195,9 @@ def dropout(x: th.Tensor, p: float, training: bool) -> th.Tensor:
     return x * mask
 
 
-def matmul_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None, matmul_dtype: th.dtype) -> th.Tensor:
+def matmul_linear(
+    x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None, matmul_dtype: th.dtype, simulated: bool = False
+) -> th.Tensor:
     """
     ``F.linear(x, weight, bias)`` with the product computed in ``matmul_dtype``
     (:mod:`~sb3_tdmpc.common.precision`): in bfloat16, ``x`` and ``weight`` are rounded to bfloat16, the product is
@@ -206,11 +208,13 @@ def matmul_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None, matmu
     :param weight: (out_features, in_features)
     :param bias: (out_features,) or None
     :param matmul_dtype: dtype of the matrix product
+    :param simulated: compute the bfloat16 product in float32 arithmetic on the rounded values (same rounding)
     :return: (..., out_features), float32
     """
     if x.dtype == matmul_dtype == weight.dtype:
         return F.linear(x, weight, bias)
-    product = F.linear(x.to(matmul_dtype), cast_weight(weight, matmul_dtype)).float()
+    inputs = to_product(x, matmul_dtype, simulated), cast_weight(weight, matmul_dtype, simulated)
+    product = from_product(F.linear(*inputs), matmul_dtype, simulated)
     # conversion, then an in-place float32 add: 2-4x faster on CPU than one type-promoting `product + bias`
     return product if bias is None else product.add_(bias)
 
@@ -222,33 +226,40 @@ class Linear(nn.Linear):
     """
 
     matmul_dtype: th.dtype = th.float32
+    simulated: bool = False
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        return matmul_linear(x, self.weight, self.bias, self.matmul_dtype)
+        return matmul_linear(x, self.weight, self.bias, self.matmul_dtype, self.simulated)
 
 
 class Conv2d(nn.Conv2d):
     """``nn.Conv2d`` whose convolution runs in ``matmul_dtype``, with a float32 output (as :class:`Linear`)."""
 
     matmul_dtype: th.dtype = th.float32
+    simulated: bool = False
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         if x.dtype == self.matmul_dtype == self.weight.dtype:
             return super().forward(x)
-        product = self._conv_forward(x.to(self.matmul_dtype), cast_weight(self.weight, self.matmul_dtype), None).float()
+        dtype, simulated = self.matmul_dtype, self.simulated
+        inputs = to_product(x, dtype, simulated), cast_weight(self.weight, dtype, simulated)
+        product = from_product(self._conv_forward(*inputs, None), dtype, simulated)
         return product if self.bias is None else product.add_(self.bias.view(-1, 1, 1))
 
 
-def set_matmul_dtype(module: nn.Module, dtype: th.dtype) -> None:
+def set_matmul_dtype(module: nn.Module, dtype: th.dtype, simulated: bool = False) -> None:
     """
     Set the matrix-product dtype of every :class:`Linear`, :class:`Conv2d` and :class:`EnsembleLinear` in ``module``.
 
     :param module: a network
     :param dtype: th.float32 or th.bfloat16
+    :param simulated: compute the bfloat16 products in float32 arithmetic on bfloat16-rounded values
+        (``precision="bfloat16-simulated"``)
     """
     for layer in module.modules():
         if isinstance(layer, Linear | Conv2d | EnsembleLinear):
             layer.matmul_dtype = dtype
+            layer.simulated = simulated and dtype != th.float32
 
 
 def normed_linear(in_dim: int, out_dim: int, dropout: float = 0.0, activation: nn.Module | None = None) -> nn.Sequential:
@@ -322,9 +333,9 @@ def linear_on_cat(linear: nn.Linear, z: th.Tensor, a: th.Tensor) -> th.Tensor:
     """
     if z.shape[:-1] == a.shape[:-1]:
         return linear(th.cat([z, a], dim=-1))
-    matmul_dtype = getattr(linear, "matmul_dtype", th.float32)
-    weight_z, weight_a = cast_weight(linear.weight, matmul_dtype).split([z.shape[-1], a.shape[-1]], dim=1)
-    return matmul_linear(a, weight_a, linear.bias, matmul_dtype) + matmul_linear(z, weight_z, None, matmul_dtype)
+    dtype, simulated = getattr(linear, "matmul_dtype", th.float32), getattr(linear, "simulated", False)
+    weight_z, weight_a = cast_weight(linear.weight, dtype, simulated).split([z.shape[-1], a.shape[-1]], dim=1)
+    return matmul_linear(a, weight_a, linear.bias, dtype, simulated) + matmul_linear(z, weight_z, None, dtype, simulated)
 
 
 def mlp_on_cat(net: nn.Sequential, z: th.Tensor, a: th.Tensor) -> th.Tensor:
@@ -378,6 +389,7 @@ class EnsembleLinear(nn.Module):
     """
 
     matmul_dtype: th.dtype = th.float32
+    simulated: bool = False
 
     def __init__(self, num_members: int, in_dim: int, out_dim: int):
         super().__init__()
@@ -404,14 +416,23 @@ class EnsembleLinear(nn.Module):
         if weight.dtype != self.matmul_dtype:
             # Products in bfloat16 (inputs cast before the stride-0 expand, so nothing is copied per member), then the
             # float32 bias: float32 outputs, as matmul_linear.
-            weight = cast_weight(weight, self.matmul_dtype)
+            dtype, simulated = self.matmul_dtype, self.simulated
+
+            def expand(part: th.Tensor) -> th.Tensor:
+                # the members' gradients of a shared input are summed in bfloat16 (simulated: rounded first, as there)
+                shared = part.expand(count, *part.shape)
+                return round_gradient(shared, dtype) if simulated else shared
+
+            weight = cast_weight(weight, dtype, simulated)
             if isinstance(x, tuple):
-                z, a = (part.to(self.matmul_dtype) for part in x)
+                z, a = (to_product(part, dtype, simulated) for part in x)
                 weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)
-                product = th.bmm(a.expand(count, *a.shape), weight_a).float().add_(bias)
-                return product.add_(th.bmm(z.expand(count, *z.shape), weight_z))
-            x = x.to(self.matmul_dtype)
-            return th.bmm(x.expand(count, *x.shape) if x.dim() == 2 else x, weight).float().add_(bias)
+                product = from_product(th.bmm(expand(a), weight_a), dtype, simulated).add_(bias)
+                product_z = th.bmm(expand(z), weight_z)
+                return product.add_(from_product(product_z, dtype, simulated) if simulated else product_z)
+            x = to_product(x, dtype, simulated)
+            product = th.bmm(expand(x) if x.dim() == 2 else x, weight)
+            return from_product(product, dtype, simulated).add_(bias)
         if isinstance(x, tuple):
             z, a = x
             weight_z, weight_a = weight.split([z.shape[-1], a.shape[-1]], dim=1)

@@ -144,7 +144,7 @@ class PlanningPolicy(BasePolicy):
 
     @property
     def precision(self) -> str:
-        """The dtype of the world model's matrix products, "float32" or "bfloat16"."""
+        """The dtype of the world model's matrix products, "float32", "bfloat16" or "bfloat16-simulated"."""
         return self.world_model.precision
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -159,7 +159,7 @@ class PlanningPolicy(BasePolicy):
         """
         Set the dtype of the world model's matrix products.
 
-        :param precision: "float32" or "bfloat16"
+        :param precision: "float32", "bfloat16" or "bfloat16-simulated"
         """
         self.world_model.set_precision(precision)
 

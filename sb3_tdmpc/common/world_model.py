@@ -9,7 +9,7 @@ from torch import nn
 
 from sb3_tdmpc.common.distributional import two_hot_inv
 from sb3_tdmpc.common.layers import EnsembleLinear, QEnsemble, SimNorm, mlp, mlp_on_cat, set_matmul_dtype
-from sb3_tdmpc.common.precision import DTYPES
+from sb3_tdmpc.common.precision import PRODUCT_FORMATS
 
 QReturnType = Literal["min", "avg", "all"]
 
@@ -126,12 +126,13 @@ class WorldModel(nn.Module):
         """
         Set the dtype of every matrix product of the world model (weights and everything else stay float32).
 
-        :param precision: "float32" or "bfloat16"
+        :param precision: "float32", "bfloat16" or "bfloat16-simulated"
         """
-        if precision not in DTYPES:
-            raise ValueError(f"precision={precision!r}: the world model takes one of {tuple(DTYPES)} (resolve 'auto' first).")
+        if precision not in PRODUCT_FORMATS:
+            known = tuple(PRODUCT_FORMATS)
+            raise ValueError(f"precision={precision!r}: the world model takes one of {known} (resolve 'auto' first).")
         self.precision = precision
-        set_matmul_dtype(self, DTYPES[precision])
+        set_matmul_dtype(self, *PRODUCT_FORMATS[precision])
 
     def _init_weights(self) -> None:
         """

@@ -15,7 +15,7 @@ from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
 from sb3_tdmpc.common.layers import Linear, elu_linear, elu_mlp, mlp_on_cat, normed_linear, set_matmul_dtype
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.policies import PlanningPolicy, PriorAction, check_observation_space, with_fused_step
-from sb3_tdmpc.common.precision import DTYPES, reuse_weight_casts
+from sb3_tdmpc.common.precision import PRODUCT_FORMATS, reuse_weight_casts
 
 
 def q_function(in_dim: int, mlp_dim: int) -> nn.Sequential:
@@ -101,12 +101,13 @@ class TOLD(nn.Module):
         """
         Set the dtype of every matrix product (weights and everything else stay float32).
 
-        :param precision: "float32" or "bfloat16"
+        :param precision: "float32", "bfloat16" or "bfloat16-simulated"
         """
-        if precision not in DTYPES:
-            raise ValueError(f"precision={precision!r}: the world model takes one of {tuple(DTYPES)} (resolve 'auto' first).")
+        if precision not in PRODUCT_FORMATS:
+            known = tuple(PRODUCT_FORMATS)
+            raise ValueError(f"precision={precision!r}: the world model takes one of {known} (resolve 'auto' first).")
         self.precision = precision
-        set_matmul_dtype(self, DTYPES[precision])
+        set_matmul_dtype(self, *PRODUCT_FORMATS[precision])
 
     def encode(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
         """``h(s)``: latent states (..., latent_dim) of preprocessed observations."""

@@ -89,8 +89,8 @@ class TDMPC(TDMPCBase):
         TD-MPC code has none): ``learn`` then executes the policy's action with its noise after the seed phase, and
         ``predict`` the deterministic ``tanh(pi(z))`` (``deterministic=True``) or a noisy one. A plain attribute
     :param precision: dtype of the matrix products: "float32", "bfloat16" (bfloat16 inputs, float32 accumulation and
-        everything else float32) or "auto" (bfloat16 where the device multiplies it natively), see
-        :mod:`~sb3_tdmpc.common.precision`
+        everything else float32), "auto" (bfloat16 where the device multiplies it natively) or "bfloat16-simulated"
+        (bfloat16's rounding in float32 arithmetic, any device), see :mod:`~sb3_tdmpc.common.precision`
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
     :param replay_buffer_class: sequence replay buffer class; default the prioritized one of the official code
         (:class:`~sb3_tdmpc.common.prioritized.PrioritizedSequenceReplayBuffer`, or its Dict variant; its ``alpha``

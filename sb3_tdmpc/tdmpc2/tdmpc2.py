@@ -107,7 +107,9 @@ class TDMPC2(TDMPCBase):
     :param precision: dtype of the matrix products: "float32", "bfloat16" (products with bfloat16 inputs and float32
         accumulation; weights, optimizer states, losses and planning stay float32, see
         :mod:`~sb3_tdmpc.common.precision`) or "auto" (bfloat16 where the device multiplies it natively: CUDA capability
-        >= 8.0, CPUs with AMX or AVX512-BF16); change it on a built model with :meth:`set_precision`
+        >= 8.0, CPUs with AMX or AVX512-BF16); "bfloat16-simulated" computes bfloat16's rounding with float32
+        arithmetic on any device (to measure how bfloat16 learns where it is not native; float32's speed). Change it on
+        a built model with :meth:`set_precision`
     :param compile: ``torch.compile`` the world model's networks (:meth:`WorldModel.compile`, default inductor mode,
         no CUDA graphs): fuses each ``Linear -> LayerNorm -> Mish`` chain (and its backward) into few kernels, which
         mostly helps on GPUs. Compiling takes a minute or two at the first plans and updates; on CPU the eager path is
