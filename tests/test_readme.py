@@ -1,8 +1,13 @@
 """
-The README runs as written: every Python block and every command of its bash blocks, in order, in a copy of the
-repository, with the training budgets cut (fewer steps, seeds and evaluation episodes; nothing else changed, except
-that a benchmark's bfloat16 runs are left out on a machine without native bfloat16, which refuses them).
-Install lines (CI installs the package) and the test command itself are skipped.
+The README runs as written: every Python block and every command of its bash blocks, with the training budgets cut
+(fewer steps, seeds and evaluations; nothing else changed, except that a benchmark's bfloat16 runs are left out on a
+machine without native bfloat16, which refuses them). Install lines (CI installs the package) and the test command
+itself are skipped.
+
+The commands run in independent groups (one test each, so that the test workers share them), each group in order in
+its own copy of the repository: the zoo commands of one environment (training runs and the commands that read them:
+enjoy, ``compare --plot-only``, the planner and adaptation benchmarks), a benchmark command with the ``--merge``
+commands that add seeds to it, and every other command alone.
 """
 
 import os
@@ -33,7 +38,8 @@ PYTHON_CUTS = {
     "total_timesteps=3_000, learning_starts=1000": "total_timesteps=60, learning_starts=30",
 }
 # Training flags of the zoo-style commands -> cut values (added when missing).
-TRAIN_CUTS = {"-n": "40", "--eval-freq": "20", "--eval-episodes": "1"}
+# (One evaluation, at the end: evaluations of 1000-step planned episodes are most of the cut commands' time.)
+TRAIN_CUTS = {"-n": "40", "--eval-freq": "40", "--eval-episodes": "1"}
 # Added to the end of the -params of tdmpc2 and tdmpc runs (the zoo keeps only the last -params, and in it the last value
 # of a setting): a short seed phase, small batches and a small planner, so that evaluations of 500- or 1000-step
 # episodes take seconds.
@@ -119,7 +125,7 @@ def cut_learning(tokens: list[str], module: str, output: Path) -> list[str]:
     """A compare or learning-benchmark command with a cut budget."""
     tokens = without_emulated_bfloat16(tokens)
     steps_flag = "-n" if module == "sb3_tdmpc.compare" else "--steps"
-    for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "20", "--eval-episodes": "1"}.items():
+    for flag, value in {steps_flag: "40", "--seeds": "1", "--eval-freq": "40", "--eval-episodes": "1"}.items():
         tokens = set_flag(tokens, flag, value)
     tokens = with_algo_args_budgets(tokens)
     if module == "sb3_tdmpc.compare":
@@ -130,17 +136,66 @@ def cut_learning(tokens: list[str], module: str, output: Path) -> list[str]:
     return set_flag(tokens, "--output", str(output / "learning.json"))
 
 
+def runs_here(command: str) -> bool:
+    """False for the README's install lines, exports and its test command."""
+    tokens = shlex.split(command)
+    return not (tokens[0] == "export" or tokens[:2] == ["pip", "install"] or tokens[:3] == ["python", "-m", "pytest"])
+
+
+def module_of(tokens: list[str]) -> str:
+    """The module or script a ``python`` command runs."""
+    return tokens[2] if tokens[1] == "-m" else tokens[1]
+
+
+def zoo_env(tokens: list[str]) -> str | None:
+    """
+    The environment (as the zoo names its run folders) whose zoo runs a command trains or reads, or None for a command
+    that writes only its own outputs.
+    """
+    if tokens[0] != "python":
+        return None
+    module = module_of(tokens)
+    if module in ("sb3_tdmpc.train", "sb3_tdmpc.enjoy") or (module == "sb3_tdmpc.compare" and "--plot-only" in tokens):
+        return tokens[tokens.index("--env") + 1].replace("/", "-")
+    if module == "benchmarks/planner_vs_prior.py":
+        return Path(tokens[2]).name.rsplit("_", 1)[0]
+    if module == "benchmarks/adaptation.py":
+        return Path(tokens[tokens.index("--model") + 1]).parent.name.rsplit("_", 1)[0]
+    return None
+
+
+def command_groups() -> dict[str, list[str]]:
+    """The README's commands that run here, in independent groups (named for the test ids), each in README order."""
+    groups: dict[str, list[str]] = {}
+    merged_into = None  # the group of the last benchmark command: a --merge command adds its seeds to that one's results
+    for command in filter(runs_here, commands()):
+        tokens = shlex.split(command)
+        env = zoo_env(tokens)
+        if env is not None:
+            name = f"zoo-{env}"
+        elif "--merge" in tokens:
+            assert merged_into is not None, f"README command merges with no benchmark command before it: {command}"
+            name = merged_into
+        else:
+            script = module_of(tokens).split(".")[-1] if tokens[:2] == ["python", "-m"] else Path(tokens[1]).stem
+            env_name = tokens[tokens.index("--env") + 1].replace("/", "-") if "--env" in tokens else ""
+            name = "-".join(filter(None, [f"{len(groups):02d}", script, env_name]))
+            merged_into = name
+        groups.setdefault(name, []).append(command)
+    return groups
+
+
 def cut(command: str, output: Path) -> list[str] | None:
     """The command with a cut budget, or None when it is not run here."""
-    tokens = shlex.split(command)
-    if tokens[0] == "export" or tokens[:2] == ["pip", "install"] or tokens[:3] == ["python", "-m", "pytest"]:
+    if not runs_here(command):
         return None
+    tokens = shlex.split(command)
     if tokens[0] == "bash" and tokens[1].endswith("device_check.sh"):
         return [*tokens, "--device", "cpu", "--quick"]
     if tokens[0] != "python":
         raise AssertionError(f"README command not covered by the README test: {command}")
+    module = module_of(tokens)
     tokens[0] = sys.executable
-    module = tokens[2] if tokens[1] == "-m" else tokens[1]
     if module == "sb3_tdmpc.train":
         for flag, value in TRAIN_CUTS.items():
             tokens = set_flag(tokens, flag, value)
@@ -165,7 +220,7 @@ def cut(command: str, output: Path) -> list[str] | None:
     raise AssertionError(f"README command not covered by the README test: {command}")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def workdir(tmp_path_factory) -> Path:
     """A copy of the repository's tracked files, so that the README's relative paths work and nothing lands in it."""
     copy = tmp_path_factory.mktemp("readme") / "repo"
@@ -197,10 +252,19 @@ def test_python_blocks_run(workdir):
         run([sys.executable, str(script)], workdir)
 
 
-def test_commands_run(workdir, tmp_path):
+def test_every_command_runs_in_one_group():
     listed = commands()
     assert any("sb3_tdmpc.train" in command for command in listed) and "python -m pytest tests -n auto" in listed
-    for command in listed:
-        args = cut(command, tmp_path)
-        if args is not None:
-            run(args, workdir)
+    grouped = [command for group in command_groups().values() for command in group]
+    assert sorted(grouped) == sorted(filter(runs_here, listed))
+    # the zoo commands that read runs are grouped with the commands that trained them
+    zoo_groups = {name: group for name, group in command_groups().items() if name.startswith("zoo-")}
+    assert "zoo-Pendulum-v1" in zoo_groups and "zoo-mt-dmc-cartpole-v0" in zoo_groups
+    for name, group in zoo_groups.items():
+        assert "sb3_tdmpc.train" in group[0], f"{name} starts with a command that reads a run: {group[0]}"
+
+
+@pytest.mark.parametrize("group", list(command_groups()))
+def test_commands_run(group, workdir, tmp_path):
+    for command in command_groups()[group]:
+        run(cut(command, tmp_path), workdir)
