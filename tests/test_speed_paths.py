@@ -331,12 +331,17 @@ def test_official_flop_count_and_ours_at_the_default_size():
 
 
 @pytest.mark.slow
-def test_compile_option_learns_predicts_and_saves(tmp_path):
-    """compile=True (torch.compile of the networks) runs on CPU, keeps the state-dict keys and survives save/load."""
+@pytest.mark.parametrize("precision", ["float32", "bfloat16-simulated"])
+def test_compile_option_learns_predicts_and_saves(tmp_path, precision):
+    """
+    compile=True (torch.compile of the networks) runs on CPU, keeps the state-dict keys, plans as the eager networks
+    do (also through bfloat16-simulated's rounding autograd Functions) and survives save/load.
+    """
     th.manual_seed(0)
-    model = TDMPC2("MlpPolicy", "Pendulum-v1", compile=True, seed=0, **small_kwargs(learning_starts=20))
+    kwargs = small_kwargs(learning_starts=20, precision=precision)
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", compile=True, seed=0, **kwargs)
     model.learn(30)
-    eager = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs(learning_starts=20))
+    eager = TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
     assert list(model.policy.state_dict()) == list(eager.policy.state_dict())
     eager.policy.load_state_dict(model.policy.state_dict())
     obs = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
@@ -345,7 +350,7 @@ def test_compile_option_learns_predicts_and_saves(tmp_path):
     np.testing.assert_allclose(actions, eager_actions, rtol=1e-4, atol=1e-4)
     model.save(tmp_path / "compiled.zip")
     loaded = TDMPC2.load(tmp_path / "compiled.zip")
-    assert loaded.compile
+    assert loaded.compile and loaded.precision == precision
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], actions, rtol=1e-4, atol=1e-4)
 
 
