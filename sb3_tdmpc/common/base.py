@@ -58,6 +58,31 @@ def base_arguments(arguments: dict[str, Any], **overrides: Any) -> dict[str, Any
     return {**{name: arguments[name] for name in names}, **overrides}
 
 
+class UpdateMetrics:
+    """
+    The metrics of the updates of one ``train`` call, kept as one running sum per metric. Keeping every update's
+    metric tensors alive until the call ends would pin the activation memory freed between them in the CPU allocator
+    (a process grows by megabytes per update through a long burst).
+    """
+
+    def __init__(self) -> None:
+        self.sums: dict[str, th.Tensor] = {}
+        self.count = 0
+
+    def add(self, metrics: dict[str, th.Tensor]) -> None:
+        """:param metrics: one update's metrics (scalar tensors)"""
+        for name, value in metrics.items():
+            value = value.detach().float()
+            self.sums[name] = value if name not in self.sums else self.sums[name] + value
+        self.count += 1
+
+    def means(self) -> dict[str, float]:
+        """:return: the mean of each metric over the updates added (one device-to-host transfer)"""
+        names = list(self.sums)
+        means = (th.stack([self.sums[name] for name in names]) / self.count).cpu().numpy()
+        return {name: float(value) for name, value in zip(names, means, strict=True)}
+
+
 class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
     """
     Base class of the TD-MPC family's SB3 algorithms (:class:`~sb3_tdmpc.TDMPC2`, :class:`~sb3_tdmpc.TDMPC`).
@@ -439,23 +464,23 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.policy.optimizer, self.policy.pi_optimizer])
         start = time.perf_counter()
+        metrics = UpdateMetrics()
         if self.seed_updates_completed < self.learning_starts:
             # The TD-MPC family pretrains on the seed data with as many updates as seed steps (this call's gradient steps).
-            metrics = self._seed_phase_updates(batch_size)
+            self._seed_phase_updates(batch_size, metrics)
         else:
-            metrics = [self._gradient_step(batch_size) for _ in range(gradient_steps)]
+            for _ in range(gradient_steps):
+                metrics.add(self._gradient_step(batch_size))
         elapsed_ms = 1000 * (time.perf_counter() - start)
         self.policy.set_training_mode(False)
-        if not metrics:
+        if metrics.count == 0:
             return
 
-        names = list(metrics[0])
-        means = th.stack([th.stack([m[name] for m in metrics]).mean() for name in names]).cpu().numpy()
-        for name, value in zip(names, means, strict=True):
-            self.logger.record(f"train/{name}", float(value))
+        for name, value in metrics.means().items():
+            self.logger.record(f"train/{name}", value)
         self._record_train_state()
         self.logger.record("train/precision", self.policy.precision)
-        self.logger.record("train/update_time_ms", elapsed_ms / len(metrics))
+        self.logger.record("train/update_time_ms", elapsed_ms / metrics.count)
         if self._plan_times_ms:
             self.logger.record("train/plan_time_ms", float(np.mean(self._plan_times_ms)))
             self._plan_times_ms.clear()
@@ -478,11 +503,14 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         """
         raise NotImplementedError
 
-    def _seed_phase_updates(self, batch_size: int) -> list[dict[str, th.Tensor]]:
+    def _seed_phase_updates(self, batch_size: int, metrics: UpdateMetrics) -> None:
         """
         The remaining updates of the burst that ends the seed phase, counted one by one in ``seed_updates_completed`` (so
         an interrupted burst is resumed by the next ``learn()``, also after save/load). Progress shows in the progress
         bar (``progress_bar=True``) and, at ``verbose >= 1``, in a line every 10 %.
+
+        :param batch_size: windows per update
+        :param metrics: receives the metrics of each update
         """
         name, total = type(self).__name__, self.learning_starts
         if self.verbose >= 1:
@@ -493,9 +521,8 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         progress_bar = getattr(self._progress_bar_callback, "pbar", None)
         report_every = max(1, total // 10)
         start, first = time.perf_counter(), self.seed_updates_completed
-        metrics = []
         while self.seed_updates_completed < total:
-            metrics.append(self._gradient_step(batch_size))
+            metrics.add(self._gradient_step(batch_size))
             self.seed_updates_completed += 1
             done = self.seed_updates_completed
             if progress_bar is not None:
@@ -506,7 +533,6 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
                 print(f"{name}: seed-phase updates {done}/{total} ({elapsed:.0f} s, about {left:.0f} s left)")
         if progress_bar is not None:
             progress_bar.set_description_str("")
-        return metrics
 
     def _warn_if_no_window_can_form(self) -> None:
         """Warn once when the stored episodes are all shorter than the horizon, so that no update can ever run."""
