@@ -4,12 +4,28 @@ import os
 
 import numpy as np
 import pytest
-from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback, StopTrainingOnMaxEpisodes
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_tdmpc import TDMPC2
+from sb3_tdmpc.common.callbacks import EvalAfterUpdatesCallback
 from tests.conftest import small_kwargs
+
+
+class UpdatesAtEvaluation(BaseCallback):
+    """Records the model's update count and the parent's step count at each evaluation (``callback_after_eval``)."""
+
+    def __init__(self, stop_after: int | None = None):
+        super().__init__()
+        self.updates: list[int] = []
+        self.steps: list[int] = []
+        self.stop_after = stop_after
+
+    def _on_step(self) -> bool:
+        self.updates.append(self.model._n_updates)
+        self.steps.append(self.parent.num_timesteps)
+        return self.stop_after is None or len(self.updates) < self.stop_after
 
 
 def test_eval_and_checkpoint_callbacks(tmp_path):
@@ -33,6 +49,34 @@ def test_eval_and_checkpoint_callbacks(tmp_path):
     TDMPC2.load(tmp_path / "ckpt" / "rl_model_100_steps.zip").load_replay_buffer(
         tmp_path / "ckpt" / "rl_model_replay_buffer_100_steps.pkl"
     )
+
+
+@pytest.mark.parametrize("callback_class", [EvalCallback, EvalAfterUpdatesCallback])
+def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class):
+    # Updates after each Pendulum episode (200 steps), the seed phase one episode: the burst of 200 updates follows the
+    # second episode (SB3 trains once num_timesteps > learning_starts), then 200 updates per episode.
+    model = TDMPC2(
+        "MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=200, train_freq=(1, "episode"), gradient_steps=-1)
+    )
+    recorder = UpdatesAtEvaluation()
+    evaluation = callback_class(
+        model.get_env(), eval_freq=200, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=recorder
+    )
+    model.learn(600, callback=evaluation)
+    with np.load(tmp_path / "evaluations.npz") as log:
+        np.testing.assert_array_equal(log["timesteps"], [200, 400, 600])  # recorded at the steps they were due
+    assert recorder.steps == [200, 400, 600]
+    # SB3's EvalCallback evaluates inside the rollout, before the updates of the episode it closes
+    assert recorder.updates == ([0, 200, 400] if callback_class is EvalAfterUpdatesCallback else [0, 0, 200])
+
+
+def test_evaluation_after_updates_can_stop_training(tmp_path):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    recorder = UpdatesAtEvaluation(stop_after=1)
+    model.learn(
+        1000, callback=EvalAfterUpdatesCallback(model.get_env(), eval_freq=60, n_eval_episodes=1, callback_after_eval=recorder)
+    )
+    assert recorder.steps == [60] and model.num_timesteps == 61  # stopped at the env step after the evaluation
 
 
 def test_stop_training_callback():
