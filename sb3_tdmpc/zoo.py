@@ -30,6 +30,7 @@ from typing import Any
 
 import gymnasium as gym
 import optuna
+import yaml
 import rl_zoo3.enjoy
 import rl_zoo3.exp_manager
 import rl_zoo3.record_video
@@ -47,6 +48,10 @@ from sb3_tdmpc.envs.multitask import group_env_kwargs
 
 HYPERPARAMS_DIR = Path(__file__).parent / "zoo_hyperparams"
 DEFAULT_ALGO = "tdmpc2"
+
+# Keys of a yml entry that set the train command's evaluation (agent steps between evaluations, episodes per
+# evaluation) where --eval-freq / --eval-episodes are not given: the papers' protocol of that task.
+EVALUATION_KEYS = {"eval_freq": "--eval-freq", "eval_episodes": "--eval-episodes"}
 
 # Packages whose import registers env ids the yml files use (e.g. FetchReach-v4), imported on demand.
 OPTIONAL_ENV_PACKAGES = ("gymnasium_robotics",)
@@ -114,13 +119,23 @@ _zoo_preprocess_hyperparams = ExperimentManager._preprocess_hyperparams
 
 def preprocess_hyperparams(self: ExperimentManager, hyperparams: dict[str, Any]) -> Any:
     """
-    The zoo's ``_preprocess_hyperparams``; for an ``mt/`` task group, ``n_envs`` (per task in the yml and on the command
-    line) becomes the number of env columns, so that the zoo's step counting (``--eval-freq``, ``--save-freq``) holds.
+    The zoo's ``_preprocess_hyperparams``, with three changes:
+
+    - the evaluation keys of an entry (``EVALUATION_KEYS``, which :func:`zoo_argv` turned into ``--eval-freq`` /
+      ``--eval-episodes``) are removed before the rest goes to the algorithm;
+    - the eval env gets the entry's ``env_kwargs`` (the zoo gives it only those of ``--env-kwargs`` /
+      ``--eval-env-kwargs``, so an entry's ``action_repeat`` would not reach the evaluation);
+    - for an ``mt/`` task group, ``n_envs`` (per task in the yml and on the command line) becomes the number of env
+      columns, so that the zoo's step counting (``--eval-freq``, ``--save-freq``) holds.
     """
+    hyperparams = {key: value for key, value in hyperparams.items() if key not in EVALUATION_KEYS}
     tasks = MULTITASK_GROUPS.get(self.env_name.gym_id)
     if tasks is not None:
         hyperparams = {**hyperparams, "n_envs": hyperparams.get("n_envs", 1) * len(tasks)}
-    return _zoo_preprocess_hyperparams(self, hyperparams)
+    result = _zoo_preprocess_hyperparams(self, hyperparams)
+    if self._eval_env_kwargs_args is None:
+        self.eval_env_kwargs = self.env_kwargs
+    return result
 
 
 def create_envs(self: ExperimentManager, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
@@ -240,10 +255,35 @@ def import_env_package_for(env_id: str) -> None:
             continue
 
 
+def evaluation_defaults(conf_file: Path, env_id: str, argv: list[str]) -> list[str]:
+    """
+    The evaluation flags an entry of a yml file sets (``eval_freq``, ``eval_episodes``), for those not on the command
+    line.
+
+    :param conf_file: the yml file of hyperparameters
+    :param env_id: the ``--env`` value
+    :param argv: command line arguments without the program name
+    :return: e.g. ``["--eval-freq", "5000", "--eval-episodes", "10"]``
+    """
+    if conf_file.suffix not in (".yml", ".yaml") or not conf_file.is_file():
+        return []
+    entry = (yaml.safe_load(conf_file.read_text()) or {}).get(env_id) or {}
+    parser = argparse.ArgumentParser(add_help=False)
+    for flag in EVALUATION_KEYS.values():
+        parser.add_argument(flag)
+    given = vars(parser.parse_known_args(argv)[0])
+    flags = []
+    for key, flag in EVALUATION_KEYS.items():
+        if key in entry and given[flag.lstrip("-").replace("-", "_")] is None:
+            flags += [flag, str(int(entry[key]))]
+    return flags
+
+
 def zoo_argv(argv: list[str], *, conf: bool = True, folder: str | None = None) -> list[str]:
     """
     Complete a zoo command line with this package's defaults, leaving every explicit flag alone:
-    ``--algo tdmpc2``, ``--conf-file <packaged yml of the algo>`` (when ``conf``), ``--folder <folder>`` (when given).
+    ``--algo tdmpc2``, ``--conf-file <packaged yml of the algo>`` (when ``conf``), the evaluation flags of the env's
+    entry in that file (:func:`evaluation_defaults`), ``--folder <folder>`` (when given).
 
     Registers our algorithms and envs, and the env package the ``--env`` value needs.
 
@@ -267,10 +307,13 @@ def zoo_argv(argv: list[str], *, conf: bool = True, folder: str | None = None) -
         completed += ["--algo", algo]
     if known.env is not None:
         import_env_package_for(known.env)
-    if conf and known.conf_file is None:
+    conf_file = known.conf_file
+    if conf and conf_file is None:
         conf_file = packaged_conf_file(algo)
         if conf_file is not None:
             completed += ["--conf-file", str(conf_file)]
+    if conf and conf_file is not None and known.env is not None:
+        completed += evaluation_defaults(Path(conf_file), known.env, argv)
     if folder is not None and known.folder is None:
         completed += ["--folder", folder]
     return completed

@@ -166,15 +166,49 @@ def test_yml_files_cover_the_same_env_ids():
         hyperparams = configs["tdmpc2"][env_id]
         if env_id.startswith(("dmc/", "mw/", "mt/")):
             assert hyperparams["episodic"] is False
-        assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"] == configs["tdmpc"][env_id]["n_timesteps"]
+        assert hyperparams["n_timesteps"] == configs["sac"][env_id]["n_timesteps"]
+        if not env_id.startswith("dmc/"):  # TD-MPC's DMControl entries have the official budgets (next test)
+            assert hyperparams["n_timesteps"] == configs["tdmpc"][env_id]["n_timesteps"]
     # the official per-task settings of TD-MPC (cfgs/tasks/humanoid.yaml, dog.yaml)
     assert configs["tdmpc"]["dmc/humanoid-walk-v0"]["iterations"] == 12
     assert configs["tdmpc"]["dmc/dog-run-v0"]["batch_size"] == 2048
 
 
+def test_tdmpc_dmc_entries_follow_the_official_protocol():
+    from sb3_tdmpc.envs import paper_task_name
+    from sb3_tdmpc.envs.dmc import tdmpc_action_repeat
+
+    config = yaml.safe_load((HYPERPARAMS_DIR / "tdmpc.yml").read_text())
+    official_env_steps = {"humanoid": 3_000_000, "dog": 5_000_000}
+    dmc_ids = [env_id for env_id in YML_ENV_IDS if env_id.startswith("dmc/")]
+    for env_id in dmc_ids:
+        entry, task = config[env_id], paper_task_name(env_id)
+        action_repeat = entry["env_kwargs"]["action_repeat"]
+        assert action_repeat == tdmpc_action_repeat(task), env_id
+        assert entry["n_timesteps"] * action_repeat == official_env_steps.get(task.split("-")[0], 500_000), env_id
+        assert entry["eval_freq"] * action_repeat == 20_000 and entry["eval_episodes"] == 10, env_id
+        assert entry["learning_starts"] == 5000 and entry["gradient_steps"] == -1, env_id
+        assert entry["train_freq"] == [1, "episode"], env_id
+    assert [tdmpc_action_repeat(task) for task in ("cartpole-swingup", "walker-walk", "cup-catch", "dog-run")] == [8, 2, 4, 2]
+
+
+def test_yml_evaluation_keys_become_the_command_s_defaults():
+    conf = str(HYPERPARAMS_DIR / "tdmpc.yml")
+    argv = zoo_argv(["--algo", "tdmpc", "--env", "dmc/cup-catch-v0"])
+    assert argv[-4:] == ["--eval-freq", "5000", "--eval-episodes", "10"] and argv[argv.index("--conf-file") + 1] == conf
+    explicit = zoo_argv(["--algo", "tdmpc", "--env", "dmc/cup-catch-v0", "--eval-freq", "100"])
+    assert explicit.count("--eval-freq") == 1 and explicit[explicit.index("--eval-freq") + 1] == "100"
+    assert explicit[-2:] == ["--eval-episodes", "10"]
+    # entries without evaluation keys, and other conf files, leave the zoo's defaults
+    assert "--eval-freq" not in zoo_argv(["--algo", "tdmpc2", "--env", "dmc/cup-catch-v0"])
+    assert "--eval-freq" not in zoo_argv(["--algo", "tdmpc", "--env", "Pendulum-v1"])
+    assert "--eval-freq" not in zoo_argv(["--algo", "tdmpc", "--env", "dmc/cup-catch-v0"], conf=False)
+
+
 @pytest.mark.parametrize("algo", ["tdmpc2", "tdmpc"])
 def test_yml_keys_are_constructor_arguments(algo: str):
-    zoo_keys = {"n_timesteps", "policy", "monitor_kwargs", "env_wrapper", "normalize", "n_envs", "frame_stack"}
+    zoo_keys = {"n_timesteps", "policy", "monitor_kwargs", "env_wrapper", "normalize", "n_envs", "frame_stack", "env_kwargs"}
+    zoo_keys |= {"eval_freq", "eval_episodes"}  # the train command's evaluation defaults
     arguments = set(inspect.signature(getattr(sb3_tdmpc, algo.upper()).__init__).parameters)
     for env_id, hyperparams in yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text()).items():
         assert set(hyperparams) - zoo_keys <= arguments, env_id
@@ -294,6 +328,22 @@ def test_task_group_trains_one_column_per_task_and_evaluates_each(tmp_path: Path
         assert f"{task}/mean_reward" in result.stdout
     result = run_module("sb3_tdmpc.enjoy", *common, "--no-render", "-n", "20", cwd=tmp_path)
     assert "mt-dmc-cartpole-v0.zip" in result.stdout
+
+
+@pytest.mark.skipif(not HAS_DMC, reason="needs dm_control and shimmy (pip install sb3-tdmpc[envs])")
+def test_tdmpc_trains_and_evaluates_at_the_official_action_repeat(tmp_path: Path):
+    # the entry's env_kwargs (action repeat 4: 250 agent steps per episode) reach the training and the eval env
+    tiny = [arg if not arg.startswith("learning_starts") else "learning_starts:250" for arg in TDMPC_TINY]
+    args = ["--algo", "tdmpc", "--env", "dmc/reacher-easy-v0", "-f", "logs", *tiny, "-n", "500", "--eval-freq", "250"]
+    result = train(*args, "--eval-episodes", "1", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc" / "dmc-reacher-easy-v0_1"
+    with np.load(run / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [250, 500] and log["ep_lengths"].tolist() == [[250], [250]]
+    monitor = np.loadtxt(run / "0.monitor.csv", delimiter=",", skiprows=2)
+    assert monitor[:, 1].tolist() == [250, 250]
+    # the burst of 250 seed-phase updates follows the first planned episode, then 250 updates per episode
+    assert "pretraining the world model with 250 updates" in result.stdout
+    assert re.search(r"n_updates\s+\|\s+250\s", result.stdout)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs metaworld (pip install sb3-tdmpc[envs])")

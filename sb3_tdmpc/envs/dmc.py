@@ -11,6 +11,20 @@ from sb3_tdmpc.envs.wrappers import ActionRepeat
 
 INSTALL_HINT = "pip install sb3-tdmpc[envs]"
 
+# Action repeat of the dmc/ ids (the TD-MPC2 paper's protocol, under which its published curves were run).
+PAPER_ACTION_REPEAT = 2
+# Action repeat of the official TD-MPC code per domain (its cfgs/tasks/*.yaml), and on every other domain.
+TDMPC_DOMAIN_ACTION_REPEAT = {"cartpole": 8, "walker": 2, "finger": 2, "humanoid": 2, "dog": 2}
+TDMPC_DEFAULT_ACTION_REPEAT = 4
+
+
+def tdmpc_action_repeat(task: str) -> int:
+    """
+    :param task: paper task name, e.g. ``"cup-catch"``
+    :return: the action repeat of the official TD-MPC code on that task's domain (``"cup-catch"``: 4)
+    """
+    return TDMPC_DOMAIN_ACTION_REPEAT.get(task.split("-")[0], TDMPC_DEFAULT_ACTION_REPEAT)
+
 
 def _restore_numpy_in1d() -> None:
     """
@@ -24,7 +38,7 @@ def _restore_numpy_in1d() -> None:
 def make_dmc_env(
     domain: str,
     task: str,
-    action_repeat: int = 2,
+    action_repeat: int = PAPER_ACTION_REPEAT,
     render_mode: str | None = None,
     render_kwargs: dict[str, Any] | None = None,
     task_kwargs: dict[str, Any] | None = None,

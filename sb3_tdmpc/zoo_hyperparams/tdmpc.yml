@@ -6,12 +6,15 @@
 # Entries add what the official cfgs/tasks/*.yaml change for a domain (humanoid: 12 iterations and latent 100;
 # dog: 8 iterations, latent 100, batch 2048, learning rate 3e-4).
 #
-# Action repeat: the official code uses 8 on cartpole, 2 on walker, finger, humanoid and dog, and 4 on every other
-# DMControl task (cfgs/tasks/default.yaml). The dmc/ ids fix action repeat 2 for every algorithm (the TD-MPC2 paper's
-# protocol, under which the published curves that `compare` draws were run), so that tdmpc, tdmpc2 and sac see the
-# same environment and their curves share the x axis. For the official repeat, pass it to the env, e.g.
-#   python -m sb3_tdmpc.train --algo tdmpc --env dmc/cartpole-swingup-v0 --env-kwargs action_repeat:8
-# (the suite's own limit of 1000 simulator steps then ends an episode after 125 agent steps).
+# DMControl entries follow the official protocol (cfgs/default.yaml, cfgs/tasks/*.yaml, src/train.py): the official
+# action repeat of the domain (env_kwargs: 8 on cartpole; 2 on walker, finger, humanoid and dog; 4 elsewhere), so an
+# episode is 1000 / action_repeat agent steps; 5000 random seed steps (agent steps), then 5000 updates in one burst,
+# then one update per agent step collected, done after each episode (train_freq [1, episode], gradient_steps -1);
+# 500k environment steps (3M on humanoid, 5M on dog); evaluation of 10 episodes every 20k environment steps
+# (eval_freq in agent steps: 20000 / action_repeat; the train command uses eval_freq and eval_episodes unless
+# --eval-freq / --eval-episodes are given), after the updates of the episode that reaches it.
+# The tdmpc2.yml and sac.yml entries of the same ids use action repeat 2 (the TD-MPC2 paper's protocol); to compare
+# SAC at the official TD-MPC repeat, give it the same env_kwargs, e.g. --env-kwargs action_repeat:4.
 # There is no 'default' entry on purpose: an env without an entry is an error, not a silent guess.
 
 # === Gymnasium classic control and MuJoCo ===
@@ -45,66 +48,82 @@ Humanoid-v5:
   <<: *mujoco-defaults
   n_timesteps: !!float 2e6
 
-# === DeepMind Control Suite (sb3_tdmpc.envs: action repeat 2, 500 agent steps per episode) ===
-# Official action repeat in the comment after each id.
+# === DeepMind Control Suite (sb3_tdmpc.envs, at the official TD-MPC protocol above) ===
 
-dmc/cartpole-swingup-v0: &dmc-defaults  # official: 8
-  n_timesteps: !!float 4e6
+dmc/reacher-easy-v0: &dmc-repeat-4  # 250 agent steps per episode
+  n_timesteps: 125000  # 500k environment steps
   policy: 'MlpPolicy'
+  env_kwargs:
+    action_repeat: 4
+  learning_starts: 5000
+  train_freq: [1, "episode"]
+  gradient_steps: -1
+  eval_freq: 5000  # 20k environment steps
+  eval_episodes: 10
 
-dmc/cartpole-balance-v0:  # official: 8
-  <<: *dmc-defaults
+dmc/reacher-hard-v0:
+  <<: *dmc-repeat-4
 
-dmc/pendulum-swingup-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/cup-catch-v0:
+  <<: *dmc-repeat-4
 
-dmc/acrobot-swingup-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/pendulum-swingup-v0:
+  <<: *dmc-repeat-4
 
-dmc/reacher-easy-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/acrobot-swingup-v0:
+  <<: *dmc-repeat-4
 
-dmc/reacher-hard-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/cheetah-run-v0:
+  <<: *dmc-repeat-4
 
-dmc/finger-spin-v0:  # official: 2
-  <<: *dmc-defaults
+dmc/hopper-stand-v0:
+  <<: *dmc-repeat-4
 
-dmc/cup-catch-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/hopper-hop-v0:
+  <<: *dmc-repeat-4
 
-dmc/walker-stand-v0:  # official: 2
-  <<: *dmc-defaults
+dmc/quadruped-walk-v0:
+  <<: *dmc-repeat-4
 
-dmc/walker-walk-v0:  # official: 2
-  <<: *dmc-defaults
+# cfgs/tasks/cartpole.yaml: action repeat 8 (125 agent steps per episode)
+dmc/cartpole-swingup-v0: &dmc-repeat-8
+  <<: *dmc-repeat-4
+  n_timesteps: 62500
+  env_kwargs:
+    action_repeat: 8
+  eval_freq: 2500
 
-dmc/walker-run-v0:  # official: 2
-  <<: *dmc-defaults
+dmc/cartpole-balance-v0:
+  <<: *dmc-repeat-8
 
-dmc/cheetah-run-v0:  # official: 4
-  <<: *dmc-defaults
+# cfgs/tasks/walker.yaml, finger.yaml: action repeat 2 (500 agent steps per episode)
+dmc/walker-walk-v0: &dmc-repeat-2
+  <<: *dmc-repeat-4
+  n_timesteps: 250000
+  env_kwargs:
+    action_repeat: 2
+  eval_freq: 10000
 
-dmc/hopper-stand-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/walker-stand-v0:
+  <<: *dmc-repeat-2
 
-dmc/hopper-hop-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/walker-run-v0:
+  <<: *dmc-repeat-2
 
-dmc/quadruped-walk-v0:  # official: 4
-  <<: *dmc-defaults
+dmc/finger-spin-v0:
+  <<: *dmc-repeat-2
 
-# cfgs/tasks/humanoid.yaml: iterations 12, latent_dim 100 (official action repeat: 2)
+# cfgs/tasks/humanoid.yaml: action repeat 2, 3M environment steps, iterations 12, latent_dim 100
 dmc/humanoid-walk-v0:
-  <<: *dmc-defaults
-  n_timesteps: !!float 14e6
+  <<: *dmc-repeat-2
+  n_timesteps: 1500000
   iterations: 12
   policy_kwargs: "dict(latent_dim=100)"
 
-# cfgs/tasks/dog.yaml: iterations 8, latent_dim 100, batch_size 2048, lr 3e-4 (official action repeat: 2)
+# cfgs/tasks/dog.yaml: action repeat 2, 5M environment steps, iterations 8, latent_dim 100, batch_size 2048, lr 3e-4
 dmc/dog-run-v0:
-  <<: *dmc-defaults
-  n_timesteps: !!float 14e6
+  <<: *dmc-repeat-2
+  n_timesteps: 2500000
   iterations: 8
   batch_size: 2048
   learning_rate: !!float 3e-4
