@@ -47,15 +47,27 @@ from scipy import stats
 
 from sb3_tdmpc.common.callbacks import short_task_name
 from sb3_tdmpc.envs import paper_task_name
+from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT, tdmpc_action_repeat
 
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
 PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
 # Published curves of the official TD-MPC2 and SAC runs (MIT licence, Hansen et al.), shipped with the package.
 PACKAGE_DIR = Path(__file__).parent
 PAPER_RESULTS_DEFAULT = PACKAGE_DIR / "data" / "paper_results"
-PAPER_LABELS = {"tdmpc2": "TD-MPC2", "sac": "SAC", "tdmpc": "TD-MPC", "dreamerv3": "DreamerV3"}
+PAPER_LABELS = {
+    "tdmpc2": "TD-MPC2",
+    "sac": "SAC",
+    "tdmpc": "TD-MPC",
+    "dreamerv3": "DreamerV3",
+    "tdmpc_official": "TD-MPC official repo",
+}
 # Published curves drawn unless --paper-algos says otherwise, besides those of the compared algorithms.
 DEFAULT_PAPER_ALGOS = ("tdmpc2", "sac")
+# The published curves drawn besides an algorithm's own when it is compared.
+RELATED_PAPER_ALGOS = {"tdmpc": ("tdmpc", "tdmpc_official")}
+# Folders of published curves whose steps are simulator steps (the TD-MPC repository's, at its action repeat); the
+# others count agent steps at the dmc/ and mw/ ids' action repeat (the TD-MPC2 repository's curves).
+SIMULATOR_STEP_PAPER_ALGOS = ("tdmpc_official",)
 
 # Hyperparameters that change the environment an algorithm sees; they must agree for a fair comparison.
 ENV_HYPERPARAMS = ("env_wrapper", "vec_env_wrapper", "normalize", "frame_stack", "env_kwargs", "n_envs")
@@ -72,13 +84,51 @@ class Curves:
     Evaluation scores of several runs of one algorithm.
 
     :param label: legend / table label
-    :param timesteps: environment steps of the evaluations, shape (n_evals,)
+    :param timesteps: steps of the evaluations (agent or simulator steps, see ``StepAxis``), shape (n_evals,)
     :param scores: mean score of each run at each evaluation, shape (n_runs, n_evals)
     """
 
     label: str
     timesteps: np.ndarray
     scores: np.ndarray
+
+
+@dataclass
+class StepAxis:
+    """
+    What the x axis of a comparison counts: agent steps (one ``env.step`` of the agent; the zoo's ``n_timesteps`` and
+    the TD-MPC2 paper's count) or simulator steps (agent steps times the action repeat; the TD-MPC paper's count).
+
+    :param unit: ``"agent"`` or ``"env"``
+    :param task: the paper task name of the env (None: not a task of the published results)
+    """
+
+    unit: str
+    task: str | None
+
+    def run_scale(self, action_repeat: int) -> float:
+        """:return: steps on this axis per agent step of a run with ``action_repeat``"""
+        return float(action_repeat) if self.unit == "env" else 1.0
+
+    def paper_scale(self, algo: str) -> float:
+        """:return: steps on this axis per step of the published curves of ``algo``"""
+        assert self.task is not None
+        if algo in SIMULATOR_STEP_PAPER_ALGOS:
+            return 1.0 if self.unit == "env" else 1.0 / tdmpc_action_repeat(self.task)
+        return float(PAPER_ACTION_REPEAT) if self.unit == "env" else 1.0
+
+    @property
+    def label(self) -> str:
+        """:return: the axis label"""
+        return "Environment steps (simulator steps)" if self.unit == "env" else "Environment steps (agent steps)"
+
+    def description(self, action_repeats: dict[str, list[int]]) -> str:
+        """:return: what the steps of the table count, with each algorithm's action repeat"""
+        repeats = ", ".join(
+            f"{algo} {'/'.join(str(r) for r in dict.fromkeys(per_algo))}" for algo, per_algo in action_repeats.items()
+        )
+        unit = "simulator steps (agent steps x action repeat)" if self.unit == "env" else "agent steps"
+        return f"{unit}; action repeat of the runs: {repeats}."
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -91,8 +141,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("-n", "--n-timesteps", type=int, default=-1, help="Training steps (default: the yml's n_timesteps)")
     parser.add_argument("-f", "--log-folder", default="logs", help="The train command's log folder")
-    parser.add_argument("--eval-freq", type=int, default=25000, help="Evaluate every n steps (train command flag)")
-    parser.add_argument("--eval-episodes", type=int, default=5, help="Episodes per evaluation (train command flag)")
+    parser.add_argument(
+        "--eval-freq", type=int, help="Evaluate every n agent steps (train command flag; default: the yml entry's or 25000)"
+    )
+    parser.add_argument(
+        "--eval-episodes", type=int, help="Episodes per evaluation (train command flag; default: the yml entry's or 5)"
+    )
     parser.add_argument("--n-eval-envs", type=int, default=1, help="Evaluation environments (train command flag)")
     parser.add_argument("-P", "--progress", action="store_true", help="Show each run's progress bar (needs tqdm and rich)")
     parser.add_argument("--verbose", type=int, default=1, help="Verbosity of the training runs")
@@ -108,6 +162,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--plot-only", action="store_true", help="Do not train: use the latest --seeds runs of each algorithm")
     parser.add_argument("--metric", choices=["auto", "reward", "success"], default="auto", help="auto: success when logged")
+    parser.add_argument(
+        "--steps",
+        choices=["auto", "agent", "env"],
+        default="auto",
+        help="x axis and table steps: agent steps, or simulator steps (agent steps x action repeat); auto: simulator "
+        "steps on a dmc/ task when a run's action repeat is not 2 or the official TD-MPC curves are drawn",
+    )
     parser.add_argument("--table-steps", type=int, nargs="+", help=f"Steps of the table (default: {MAX_TABLE_COLUMNS} evals)")
     parser.add_argument("--paper-results", type=Path, help=f"Published curves folder (default: ${PAPER_RESULTS_ENV_VAR})")
     parser.add_argument(
@@ -123,8 +184,10 @@ def paper_algos(args: argparse.Namespace) -> list[str]:
     """:return: the algorithms whose published curves to draw: ``--paper-algos``, or the defaults and the compared ones"""
     if args.paper_algos is not None:
         return list(args.paper_algos)
-    compared = [algo for algo in args.algos if algo in PAPER_LABELS and algo not in DEFAULT_PAPER_ALGOS]
-    return [*DEFAULT_PAPER_ALGOS, *compared]
+    algos = list(DEFAULT_PAPER_ALGOS)
+    for algo in args.algos:
+        algos += [related for related in RELATED_PAPER_ALGOS.get(algo, (algo,)) if related in PAPER_LABELS]
+    return list(dict.fromkeys(algos))
 
 
 def run_dir(log_folder: str, algo: str, env_name: EnvironmentName, run_id: int) -> Path:
@@ -135,7 +198,11 @@ def run_dir(log_folder: str, algo: str, env_name: EnvironmentName, run_id: int) 
 def train_command(args: argparse.Namespace, algo: str, seed: int) -> list[str]:
     """:return: the ``sb3_tdmpc.train`` command line of one run"""
     command = [sys.executable, "-m", "sb3_tdmpc.train", "--algo", algo, "--env", args.env, "--seed", str(seed)]
-    command += ["-f", args.log_folder, "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
+    command += ["-f", args.log_folder]
+    if args.eval_freq is not None:
+        command += ["--eval-freq", str(args.eval_freq)]
+    if args.eval_episodes is not None:
+        command += ["--eval-episodes", str(args.eval_episodes)]
     command += ["--n-eval-envs", str(args.n_eval_envs), "--verbose", str(args.verbose)]
     if args.n_timesteps > 0:
         command += ["-n", str(args.n_timesteps)]
@@ -209,19 +276,34 @@ def logs_success(path: Path) -> bool:
         return "successes" in log and log["successes"].size > 0
 
 
-def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
+def run_action_repeat(path: Path, env_id: str) -> int:
+    """
+    :param path: zoo run folder
+    :param env_id: the env id the run trained on
+    :return: the run's action repeat: its ``env_kwargs`` (as saved in ``config.yml``) or the default of the id
+        (2 for ``dmc/`` and ``mw/`` ids, else 1)
+    """
+    env_kwargs = saved_yaml(path, "config.yml").get("env_kwargs") or {}
+    if isinstance(env_kwargs, dict) and "action_repeat" in env_kwargs:
+        return int(env_kwargs["action_repeat"])
+    return PAPER_ACTION_REPEAT if paper_task_name(env_id) is not None else 1
+
+
+def load_curves(label: str, run_dirs: list[Path], metric: str, step_scales: list[float] | None = None) -> Curves:
     """
     Read ``evaluations.npz`` of each run (mean over the eval episodes), truncated to the evaluations all runs have.
 
     :param label: label of the curves
     :param run_dirs: zoo run folders
     :param metric: ``"reward"`` (eval return) or ``"success"`` (success rate)
+    :param step_scales: steps on the x axis per agent step of each run (None: agent steps)
     """
     key = "successes" if metric == "success" else "results"
     timesteps, scores = [], []
-    for path in run_dirs:
+    for index, path in enumerate(run_dirs):
         with np.load(path / "evaluations.npz") as log:
-            timesteps.append(log["timesteps"])
+            scale = 1.0 if step_scales is None else step_scales[index]
+            timesteps.append((log["timesteps"] * scale).round().astype(np.int64))
             scores.append(log[key].mean(axis=1))
     n_evals = min(len(steps) for steps in timesteps)
     for steps in timesteps[1:]:
@@ -230,7 +312,9 @@ def load_curves(label: str, run_dirs: list[Path], metric: str) -> Curves:
     return Curves(label, timesteps[0][:n_evals], np.stack([score[:n_evals] for score in scores]))
 
 
-def load_task_curves(label: str, run_dirs: list[Path], metric: str) -> dict[str, Curves] | None:
+def load_task_curves(
+    label: str, run_dirs: list[Path], metric: str, step_scales: list[float] | None = None
+) -> dict[str, Curves] | None:
     """
     Per-task curves of runs on a multitask env (``episode_tasks`` in ``evaluations.npz``, written by
     :class:`~sb3_tdmpc.common.callbacks.MultitaskEvalCallback`): at each evaluation, the mean over that task's episodes.
@@ -238,16 +322,18 @@ def load_task_curves(label: str, run_dirs: list[Path], metric: str) -> dict[str,
     :param label: label of the curves
     :param run_dirs: zoo run folders
     :param metric: ``"reward"`` or ``"success"``
+    :param step_scales: steps on the x axis per agent step of each run (None: agent steps)
     :return: task name -> curves, or None when a run has no per-task evaluations
     """
     key = "successes" if metric == "success" else "results"
     per_task: dict[str, list[np.ndarray]] = {}
     timesteps = []
-    for path in run_dirs:
+    for index, path in enumerate(run_dirs):
         with np.load(path / "evaluations.npz") as log:
             if "episode_tasks" not in log:
                 return None
-            timesteps.append(log["timesteps"])
+            scale = 1.0 if step_scales is None else step_scales[index]
+            timesteps.append((log["timesteps"] * scale).round().astype(np.int64))
             values, episode_tasks = log[key], log["episode_tasks"]
             for index, task in enumerate(log["task_names"]):
                 mask = episode_tasks == index
@@ -279,10 +365,11 @@ def paper_results_dir(args: argparse.Namespace) -> Path | None:
     return None
 
 
-def load_paper_curves(folder: Path, algo: str, task: str, metric: str) -> Curves | None:
+def load_paper_curves(folder: Path, algo: str, task: str, metric: str, step_scale: float = 1.0) -> Curves | None:
     """
     Read a published learning curve ``<folder>/<algo>/<task>.csv`` (columns ``step,reward|success,seed``).
 
+    :param step_scale: steps on the x axis per step of the file
     :return: the curves at the steps every seed has, or None when the file or the metric is missing
     """
     path = folder / algo / f"{task}.csv"
@@ -293,7 +380,8 @@ def load_paper_curves(folder: Path, algo: str, task: str, metric: str) -> Curves
         return None
     by_seed = table.pivot_table(index="seed", columns="step", values=metric).dropna(axis="columns")
     label = f"{PAPER_LABELS.get(algo, algo)} (paper)"
-    return Curves(label, by_seed.columns.to_numpy(), by_seed.to_numpy())
+    steps = (by_seed.columns.to_numpy() * step_scale).round().astype(np.int64)
+    return Curves(label, steps, by_seed.to_numpy())
 
 
 def confidence_band(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -335,7 +423,9 @@ def clip_to(curves: Curves, max_step: float) -> Curves:
     return Curves(curves.label, steps, values_at(curves, steps))
 
 
-def draw_curves(curves: list[Curves], paper: list[Curves], title: str, ylabel: str) -> Figure:
+def draw_curves(
+    curves: list[Curves], paper: list[Curves], title: str, ylabel: str, xlabel: str = "Environment steps"
+) -> Figure:
     """
     Draw each algorithm's runs (thin), their mean and its band (see ``confidence_band``); ours solid, the published
     ones dashed. Every evaluation gets a marker, so that a curve with a single evaluation is still visible.
@@ -352,7 +442,7 @@ def draw_curves(curves: list[Curves], paper: list[Curves], title: str, ylabel: s
         color = line.get_color()
         ax.plot(curve.timesteps, curve.scores.T, style, marker="o", markersize=2, linewidth=0.8, color=color, alpha=0.35)
         ax.fill_between(curve.timesteps, lower, upper, color=color, alpha=0.2)
-    ax.set(title=title, xlabel="Environment steps", ylabel=ylabel)
+    ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
     ax.grid(alpha=0.3)
     caption = textwrap.fill(f"Thick: mean, thin: each run, band: {BAND_DESCRIPTION}.", width=50)
     ax.legend(title=caption, title_fontsize="small", fontsize="small")
@@ -462,6 +552,25 @@ def zoo_results(curves_by_algo: dict[str, Curves], env_name: str, folder_label: 
     return results
 
 
+def step_axis(
+    args: argparse.Namespace, task: str | None, action_repeats: dict[str, list[int]], drawn_paper_algos: list[str]
+) -> StepAxis:
+    """
+    :param args: the command line (``--steps``)
+    :param task: the paper task name of the env (None: not a task of the published results)
+    :param action_repeats: action repeat of each run, per algorithm
+    :param drawn_paper_algos: the published curves to draw
+    :return: the x axis: ``--steps``, or for ``auto`` simulator steps on a ``dmc/`` task when a run's action repeat is
+        not the TD-MPC2 protocol's or the official TD-MPC curves (which count simulator steps) are drawn
+    """
+    unit = args.steps
+    if unit == "auto":
+        repeats = {repeat for per_algo in action_repeats.values() for repeat in per_algo}
+        official = any(algo in SIMULATOR_STEP_PAPER_ALGOS for algo in drawn_paper_algos)
+        unit = "env" if args.env.startswith("dmc/") and (repeats != {PAPER_ACTION_REPEAT} or official) else "agent"
+    return StepAxis(unit, task)
+
+
 def write_report(
     args: argparse.Namespace, runs: dict[str, list[Path]], env_name: EnvironmentName, output: Path
 ) -> tuple[Path, Path]:
@@ -473,21 +582,29 @@ def write_report(
     metric = args.metric
     if metric == "auto":
         metric = "success" if all(logs_success(path) for paths in runs.values() for path in paths) else "reward"
-    curves_by_algo = {algo: load_curves(algo, run_dirs, metric) for algo, run_dirs in runs.items()}
+    task = paper_task_name(args.env)
+    paper_dir = paper_results_dir(args)
+    drawn_paper_algos = paper_algos(args) if task is not None and paper_dir is not None else []
+    action_repeats = {algo: [run_action_repeat(path, args.env) for path in paths] for algo, paths in runs.items()}
+    axis = step_axis(args, task, action_repeats, drawn_paper_algos)
+    step_scales = {algo: [axis.run_scale(repeat) for repeat in repeats] for algo, repeats in action_repeats.items()}
+    curves_by_algo = {algo: load_curves(algo, run_dirs, metric, step_scales[algo]) for algo, run_dirs in runs.items()}
     curves = list(curves_by_algo.values())
 
     paper: list[Curves] = []
-    task = paper_task_name(args.env)
-    paper_dir = paper_results_dir(args)
-    if task is not None and paper_dir is not None:
-        paper = [c for algo in paper_algos(args) if (c := load_paper_curves(paper_dir, algo, task, metric)) is not None]
+    if drawn_paper_algos:
+        assert task is not None and paper_dir is not None
+        for algo in drawn_paper_algos:
+            published = load_paper_curves(paper_dir, algo, task, metric, axis.paper_scale(algo))
+            if published is not None:
+                paper.append(published)
         shipped = paper_dir.resolve() == PAPER_RESULTS_DEFAULT.resolve()
         paper_source = portable_path(PAPER_RESULTS_DEFAULT, PACKAGE_DIR) if shipped else paper_dir.name
 
     ylabel = "Success rate" if metric == "success" else "Episode return"
     output.mkdir(parents=True, exist_ok=True)
     png_path, table_path = output / "learning_curves.png", output / "results.md"
-    draw_curves(curves, paper, args.env, ylabel).savefig(png_path, dpi=120)
+    draw_curves(curves, paper, args.env, ylabel, axis.label).savefig(png_path, dpi=120)
 
     settings_by_algo = {algo: [run_settings(path) for path in paths] for algo, paths in runs.items()}
     all_settings = [settings for algo_settings in settings_by_algo.values() for settings in algo_settings]
@@ -504,6 +621,7 @@ def write_report(
         "",
         f"{ylabel} of the evaluations: mean over runs [{BAND_DESCRIPTION}].",
         evaluation,
+        f"Steps: {axis.description(action_repeats)}",
         "",
         results_table(curves, paper, steps, decimals=2 if metric == "success" else 1).strip(),
         "",
@@ -515,7 +633,7 @@ def write_report(
     if env_differences:
         print("WARNING: the algorithms did not see the same environment:", "; ".join(env_differences))
         lines += ["**The runs used different environment settings:** " + "; ".join(env_differences), ""]
-    task_curves = {algo: load_task_curves(algo, run_dirs, metric) for algo, run_dirs in runs.items()}
+    task_curves = {algo: load_task_curves(algo, run_dirs, metric, step_scales[algo]) for algo, run_dirs in runs.items()}
     if all(task_curves.values()):
         tasks = list(next(iter(task_curves.values())).keys())  # type: ignore[union-attr]
         lines += [f"## Per task ({len(tasks)} tasks; the table above is the mean over all evaluation episodes)", ""]
@@ -527,7 +645,7 @@ def write_report(
                 results_table(curves_of_task, [], steps, decimals=2 if metric == "success" else 1).strip(),
                 "",
             ]
-            draw_curves(curves_of_task, [], f"{args.env}: {task}", ylabel).savefig(
+            draw_curves(curves_of_task, [], f"{args.env}: {task}", ylabel, axis.label).savefig(
                 output / f"learning_curves_{task}.png", dpi=120
             )
     log_folder = Path(args.log_folder)

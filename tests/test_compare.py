@@ -179,11 +179,19 @@ def test_published_td_mpc_curves_are_drawn_when_tdmpc_is_compared(tmp_path: Path
         return {row[0]: row[2] for row in rows if row and row[0].endswith("(paper)")}
 
     rows = paper_rows("--algos", "tdmpc", "tdmpc2", "sac")
-    assert list(rows) == ["TD-MPC2 (paper)", "SAC (paper)", "TD-MPC (paper)"]
-    # the shipped TD-MPC curve at step 100k: mean of the 3 published seeds
+    assert list(rows) == ["TD-MPC2 (paper)", "SAC (paper)", "TD-MPC (paper)", "TD-MPC official repo (paper)"]
+    # The official TD-MPC curves count simulator steps, so the axis does: the runs' first evaluation (100k agent steps
+    # at action repeat 2) is at 200k. There, the TD-MPC2 repository's curve (agent steps at action repeat 2) is its
+    # value at 100k, the official one its value at 200k; both the mean of the published seeds.
     published = np.loadtxt(PAPER_RESULTS_DEFAULT / "tdmpc" / "cartpole-swingup.csv", delimiter=",", skiprows=1)
     expected = published[published[:, 0] == 100_000, 1].mean()
     assert rows["TD-MPC (paper)"].startswith(f"{expected:.1f} [")
+    official = np.loadtxt(PAPER_RESULTS_DEFAULT / "tdmpc_official" / "cartpole-swingup.csv", delimiter=",", skiprows=1)
+    expected = official[official[:, 0] == 200_000, 1].mean()
+    assert rows["TD-MPC official repo (paper)"].startswith(f"{expected:.1f} [")
+    agent_rows = paper_rows("--algos", "tdmpc", "--steps", "agent", "--table-steps", "50000")
+    expected = official[official[:, 0] == 50_000 * 8, 1].mean()  # the official action repeat of cartpole is 8
+    assert agent_rows["TD-MPC official repo (paper)"].startswith(f"{expected:.1f} [")
     assert list(paper_rows("--algos", "tdmpc2", "sac")) == ["TD-MPC2 (paper)", "SAC (paper)"]
     assert list(paper_rows("--algos", "sac", "--paper-algos", "tdmpc")) == ["TD-MPC (paper)"]
 
@@ -259,3 +267,22 @@ def test_train_all_runs_the_seeds_from_first_seed(tmp_path: Path, monkeypatch):
     assert started == [("sac", 3), ("sac", 4)]
     assert [path.name for path in runs["sac"]] == [f"{ENV_ID}_1", f"{ENV_ID}_2"]
     assert compare.parse_args(["--env", ENV_ID]).first_seed == 0
+
+
+def test_runs_at_another_action_repeat_are_drawn_in_simulator_steps(tmp_path: Path):
+    logs, env_name = tmp_path / "logs", "dmc-cup-catch-v0"
+    for algo in ("tdmpc", "sac"):
+        run = write_zoo_run(logs, algo, 1, [100.0, 300.0], seed=0, eval_freq=5000, env_name=env_name)
+        config = OrderedDict([("env_kwargs", {"action_repeat": 4}), ("n_timesteps", 10000.0), ("policy", "MlpPolicy")])
+        (run / env_name / "config.yml").write_text(yaml.dump(config))
+    output = tmp_path / "out"
+    common = ["--env", "dmc/cup-catch-v0", "-f", str(logs), "--plot-only", "--seeds", "1", "-o", str(output)]
+    main(["--algos", "tdmpc", "sac", *common, "--paper-algos", "tdmpc_official"])
+    results = read_results(output)
+    header = next(line for line in results.splitlines() if line.startswith("|") and "Algorithm" in line)
+    assert [cell.strip() for cell in header.split("|")[3:-1]] == ["20,000", "40,000"]  # 5k and 10k agent steps x 4
+    assert "simulator steps (agent steps x action repeat); action repeat of the runs: tdmpc 4, sac 4." in results
+    # the official seeds at 20k and 40k environment steps: 387, 31, 42, 549, 870 and 959, 914, 950, 940, 891
+    row = next(line for line in results.splitlines() if line.startswith("| TD-MPC official repo (paper)"))
+    assert "375.8 [" in row and "930.8 [" in row
+    assert "**The runs used different environment settings" not in results
