@@ -24,7 +24,7 @@ from rl_zoo3.utils import ALGOS, StoreDict
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_tdmpc.envs import MULTITASK_GROUPS
-from sb3_tdmpc.zoo import zoo_argv
+from sb3_tdmpc.zoo import zoo_argv, zoo_extension
 
 
 def split_load_overrides(argv: list[str]) -> tuple[list[str], dict[str, Any]]:
@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"Loading the {algo} model with {load_overrides}")
         ALGOS[algo] = with_load_overrides(ALGOS[algo], load_overrides)
     sys.argv = [sys.argv[0], *with_multitask_columns(arguments)]
-    enjoy()
+    with zoo_extension():
+        enjoy()
 
 
 def with_multitask_columns(arguments: list[str]) -> list[str]:

@@ -3,8 +3,11 @@
 
 Every zoo flag works as in ``python -m rl_zoo3.train``; the differences are the defaults ``--algo tdmpc2`` and
 ``-conf sb3_tdmpc/zoo_hyperparams/<algo>.yml`` (when the package ships one for the algorithm; pass ``-conf``
-to use another file), and a summary at the end: the training time, the last evaluation, the run's folder and the
-commands that watch and plot it. Runs are written where the zoo writes them: ``<log-folder>/<algo>/<env>_<run id>/``.
+to use another file) with the evaluation settings of its entry, the experiment manager
+(:class:`~sb3_tdmpc.zoo.TDMPCExperimentManager`: task groups, evaluation after the updates, ``-i`` continuing a run
+with its step count, replay buffer and evaluations), and a summary at the end: the training time, the last
+evaluation, the run's folder and the commands that watch and plot it. Runs are written where the zoo writes them:
+``<log-folder>/<algo>/<env>_<run id>/``.
 
 Example::
 
@@ -16,36 +19,12 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.train import train
 
-from sb3_tdmpc.zoo import zoo_argv
-
-
-@contextmanager
-def recorded_run_folders() -> Iterator[list[Path]]:
-    """
-    Within this block, the run folder (``save_path``) of every zoo ``ExperimentManager`` created is recorded: the
-    folder of this run even when other runs write to the same log folder at the same time (the latest run id
-    would then name another run).
-    """
-    folders: list[Path] = []
-    original_init = ExperimentManager.__init__
-
-    def recording_init(self: ExperimentManager, *args, **kwargs) -> None:
-        original_init(self, *args, **kwargs)
-        folders.append(Path(self.save_path))
-
-    ExperimentManager.__init__ = recording_init  # type: ignore[method-assign]
-    try:
-        yield folders
-    finally:
-        ExperimentManager.__init__ = original_init  # type: ignore[method-assign]
+from sb3_tdmpc.zoo import zoo_argv, zoo_extension
 
 
 def run_summary(arguments: list[str], seconds: float, run: Path | None) -> str | None:
@@ -93,9 +72,9 @@ def main(argv: list[str] | None = None) -> None:
     arguments = zoo_argv(sys.argv[1:] if argv is None else argv)
     sys.argv = [sys.argv[0], *arguments]
     start = time.perf_counter()
-    with recorded_run_folders() as folders:
+    with zoo_extension() as managers:
         train()
-    summary = run_summary(arguments, time.perf_counter() - start, folders[-1] if folders else None)
+    summary = run_summary(arguments, time.perf_counter() - start, Path(managers[-1].save_path) if managers else None)
     if summary is not None:
         print(summary, flush=True)
 

@@ -25,20 +25,26 @@ database server). Train with the best trial, or any trial, of a finished study::
 
 import argparse
 import os
+import re
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import optuna
-import yaml
 import rl_zoo3.enjoy
-import rl_zoo3.exp_manager
 import rl_zoo3.record_video
-import rl_zoo3.utils
+import rl_zoo3.train
+import yaml
+from rl_zoo3.callbacks import SaveVecNormalizeCallback
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
-from rl_zoo3.utils import ALGOS
+from rl_zoo3.utils import ALGOS, get_wrapper_class
+from rl_zoo3.utils import create_test_env as zoo_create_test_env
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_tdmpc import common
@@ -113,59 +119,130 @@ def package_algorithms() -> dict[str, type[BaseAlgorithm]]:
     return algorithms
 
 
-_zoo_create_envs = ExperimentManager.create_envs
-_zoo_preprocess_hyperparams = ExperimentManager._preprocess_hyperparams
-
-
-def preprocess_hyperparams(self: ExperimentManager, hyperparams: dict[str, Any]) -> Any:
+class TDMPCExperimentManager(ExperimentManager):
     """
-    The zoo's ``_preprocess_hyperparams``, with three changes:
+    RL Baselines3 Zoo's ``ExperimentManager`` as this package's ``train`` command runs it:
 
-    - the evaluation keys of an entry (``EVALUATION_KEYS``, which :func:`zoo_argv` turned into ``--eval-freq`` /
-      ``--eval-episodes``) are removed before the rest goes to the algorithm;
-    - the eval env gets the entry's ``env_kwargs`` (the zoo gives it only those of ``--env-kwargs`` /
-      ``--eval-env-kwargs``, so an entry's ``action_repeat`` would not reach the evaluation);
-    - for an ``mt/`` task group, ``n_envs`` (per task in the yml and on the command line) becomes the number of env
-      columns, so that the zoo's step counting (``--eval-freq``, ``--save-freq``) holds.
+    - ``mt/`` task groups are built as one multitask VecEnv (:func:`make_multitask_vec_env`) and evaluated per task
+      (:class:`~sb3_tdmpc.common.callbacks.MultitaskEvalCallback`); on other envs the evaluation is
+      :class:`~sb3_tdmpc.common.callbacks.EvalAfterUpdatesCallback` (after the updates of the step it is due at);
+    - a yml's ``replay_buffer_class`` may name this package's buffers (``HerSequenceReplayBuffer``...);
+    - a yml entry's ``eval_freq`` / ``eval_episodes`` are the command's evaluation defaults (taken out of the
+      algorithm's arguments, see :func:`zoo_argv`), and the eval env gets the entry's ``env_kwargs``;
+    - continuing a run (``-i model.zip``) continues it: the step count goes on (no second seed phase; ``-n`` steps
+      more), the replay buffer beside the model is loaded (``replay_buffer.pkl``, or a checkpoint's
+      ``rl_model_replay_buffer_N_steps.pkl``), the evaluations stay on the run's schedule and the new run's
+      ``evaluations.npz`` starts with those of the earlier run up to the model's step;
+    - ``--save-freq`` checkpoints hold the replay buffer too when ``--save-replay-buffer`` is given.
+
+    Same arguments as ``ExperimentManager``.
     """
-    hyperparams = {key: value for key, value in hyperparams.items() if key not in EVALUATION_KEYS}
-    tasks = MULTITASK_GROUPS.get(self.env_name.gym_id)
-    if tasks is not None:
-        hyperparams = {**hyperparams, "n_envs": hyperparams.get("n_envs", 1) * len(tasks)}
-    result = _zoo_preprocess_hyperparams(self, hyperparams)
-    if self._eval_env_kwargs_args is None:
-        self.eval_env_kwargs = self.env_kwargs
-    return result
 
+    def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> Any:
+        hyperparams = {key: value for key, value in hyperparams.items() if key not in EVALUATION_KEYS}
+        buffer_class = hyperparams.get("replay_buffer_class")
+        if isinstance(buffer_class, str) and buffer_class in common.__all__:
+            hyperparams["replay_buffer_class"] = getattr(common, buffer_class)
+        tasks = MULTITASK_GROUPS.get(self.env_name.gym_id)
+        if tasks is not None:
+            # n_envs per task (yml and command line) -> env columns, so that the zoo's step counting holds
+            hyperparams["n_envs"] = hyperparams.get("n_envs", 1) * len(tasks)
+        result = super()._preprocess_hyperparams(hyperparams)
+        if self._eval_env_kwargs_args is None:  # the zoo gives the eval env only the command line's env_kwargs
+            self.eval_env_kwargs = self.env_kwargs
+        return result
 
-def create_envs(self: ExperimentManager, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
-    """
-    ``ExperimentManager.create_envs`` that builds the ``mt/`` task groups as one multitask VecEnv (``n_envs`` columns in
-    all, at least one per task; the zoo's Monitor folder, seed, wrappers and normalization); every other id goes to the
-    zoo's own.
-    """
-    group = self.env_name.gym_id
-    if group not in MULTITASK_GROUPS:
-        return _zoo_create_envs(self, n_envs, eval_env, no_log)
-    tasks = MULTITASK_GROUPS[group]
-    env_kwargs = self.eval_env_kwargs if eval_env else self.env_kwargs
-    env = make_multitask_vec_env(
-        tasks,
-        n_envs_per_task=max(n_envs // len(tasks), 1),
-        seed=self.seed,
-        env_kwargs=group_env_kwargs(group, env_kwargs),
-        monitor_dir=None if eval_env or no_log else self.save_path,
-        monitor_kwargs=self.monitor_kwargs,
-        wrapper_class=self.env_wrapper,
-        vec_env_cls=self.vec_env_class,
-        vec_env_kwargs=self.vec_env_kwargs,
-    )
-    if self.vec_env_wrapper is not None:
-        env = self.vec_env_wrapper(env)
-    return self._maybe_normalize(env, eval_env)
+    def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False) -> VecEnv:
+        """
+        The zoo's ``create_envs``; an ``mt/`` task group is one multitask VecEnv (``n_envs`` columns in all, at least
+        one per task; the zoo's Monitor folder, seed, wrappers and normalization).
+        """
+        group = self.env_name.gym_id
+        if group not in MULTITASK_GROUPS:
+            return super().create_envs(n_envs, eval_env, no_log)
+        tasks = MULTITASK_GROUPS[group]
+        env_kwargs = self.eval_env_kwargs if eval_env else self.env_kwargs
+        env = make_multitask_vec_env(
+            tasks,
+            n_envs_per_task=max(n_envs // len(tasks), 1),
+            seed=self.seed,
+            env_kwargs=group_env_kwargs(group, env_kwargs),
+            monitor_dir=None if eval_env or no_log else self.save_path,
+            monitor_kwargs=self.monitor_kwargs,
+            wrapper_class=self.env_wrapper,
+            vec_env_cls=self.vec_env_class,
+            vec_env_kwargs=self.vec_env_kwargs,
+        )
+        if self.vec_env_wrapper is not None:
+            env = self.vec_env_wrapper(env)
+        return self._maybe_normalize(env, eval_env)
 
+    def create_callbacks(self) -> None:
+        """The zoo's progress bar, checkpoints (with the replay buffer when asked) and evaluation (see the class)."""
+        if self.show_progress:
+            self.callbacks.append(ProgressBarCallback())
+        if self.save_freq > 0:
+            self.save_freq = max(self.save_freq // self.n_envs, 1)
+            checkpoint = CheckpointCallback(
+                self.save_freq, self.save_path, "rl_model", save_replay_buffer=self.save_replay_buffer, verbose=1
+            )
+            self.callbacks.append(checkpoint)
+        if self.eval_freq > 0 and not self.optimize_hyperparameters:
+            self.eval_freq = max(self.eval_freq // self.n_envs, 1)
+            if self.verbose > 0:
+                print("Creating test environment")
+            evaluation = MultitaskEvalCallback(
+                self.create_envs(self.n_eval_envs, eval_env=True),
+                callback_on_new_best=SaveVecNormalizeCallback(save_freq=1, save_path=self.params_path),
+                best_model_save_path=self.save_path,
+                n_eval_episodes=self.n_eval_episodes,
+                log_path=self.save_path,
+                eval_freq=self.eval_freq,
+                deterministic=self.deterministic_eval,
+            )
+            earlier = Path(self.trained_agent).parent / "evaluations.npz"
+            if self.continue_training and earlier.is_file():
+                evaluation.continue_record(earlier)
+            self.callbacks.append(evaluation)
 
-_zoo_create_test_env = rl_zoo3.utils.create_test_env
+    def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
+        model = super()._load_pretrained_agent(hyperparams, env)
+        checkpoint = re.fullmatch(r"rl_model_(\d+)_steps\.zip", Path(self.trained_agent).name)
+        beside = Path(self.trained_agent).parent
+        if checkpoint is not None and not (beside / "replay_buffer.pkl").is_file():
+            buffer = beside / f"rl_model_replay_buffer_{checkpoint.group(1)}_steps.pkl"
+            if buffer.is_file() and hasattr(model, "load_replay_buffer"):
+                print(f"Loading replay buffer {buffer.name}")
+                model.load_replay_buffer(buffer, truncate_last_traj=self.truncate_last_trajectory)
+        if getattr(model, "replay_buffer", None) is not None and model.replay_buffer.size() == 0:
+            warnings.warn(
+                f"Continuing {self.algo} from {self.trained_agent} with an empty replay buffer: no replay_buffer.pkl (or "
+                "checkpoint buffer) beside it. Train with --save-replay-buffer to keep the buffer with the model.",
+                stacklevel=1,
+            )
+        return model
+
+    def learn(self, model: BaseAlgorithm) -> None:
+        """The zoo's ``learn``; a continued run keeps its step count (``reset_num_timesteps=False``)."""
+        if not self.continue_training:
+            super().learn(model)
+            return
+        kwargs: dict[str, Any] = {}
+        if self.log_interval > -1:
+            kwargs["log_interval"] = self.log_interval
+        elif self.log_interval < -1:
+            kwargs["log_interval"] = None
+        if self.callbacks:
+            kwargs["callback"] = self.callbacks
+        try:
+            model.learn(self.n_timesteps, reset_num_timesteps=False, **kwargs)
+        except KeyboardInterrupt:
+            pass  # the model is saved, as the zoo does
+        finally:
+            if self.callbacks:
+                self.callbacks[0].on_training_end()
+            assert model.env is not None
+            model.env.close()
 
 
 def create_test_env(
@@ -186,7 +263,7 @@ def create_test_env(
     """
     tasks = MULTITASK_GROUPS.get(env_id)
     if tasks is None:
-        return _zoo_create_test_env(
+        return zoo_create_test_env(
             env_id, n_envs, stats_path, seed, log_dir, should_render, hyperparams, env_kwargs, vec_env_cls, vec_env_kwargs
         )
     hyperparams = hyperparams or {}
@@ -196,7 +273,7 @@ def create_test_env(
         seed=seed,
         env_kwargs=group_env_kwargs(env_id, env_kwargs),
         monitor_dir=log_dir,
-        wrapper_class=rl_zoo3.utils.get_wrapper_class(hyperparams),
+        wrapper_class=get_wrapper_class(hyperparams),
         vec_env_cls=vec_env_cls,
         vec_env_kwargs=vec_env_kwargs,
     )
@@ -206,23 +283,45 @@ def create_test_env(
     return env
 
 
+@contextmanager
+def zoo_extension() -> Iterator[list[TDMPCExperimentManager]]:
+    """
+    The one point where this package extends rl-zoo3 beyond its registries: within this block, the zoo's ``train``
+    builds a :class:`TDMPCExperimentManager` (each one recorded in the list it yields, so that a command can name its
+    run folder even when other runs write to the same log folder), and ``enjoy`` / ``record_video`` build the ``mt/``
+    task groups with :func:`create_test_env`. Everything is restored when the block ends; importing ``sb3_tdmpc``
+    changes nothing in rl-zoo3.
+    """
+    managers: list[TDMPCExperimentManager] = []
+
+    def experiment_manager(*args: Any, **kwargs: Any) -> TDMPCExperimentManager:
+        manager = TDMPCExperimentManager(*args, **kwargs)
+        managers.append(manager)
+        return manager
+
+    replaced = [
+        (rl_zoo3.train, "ExperimentManager", experiment_manager),
+        (rl_zoo3.enjoy, "create_test_env", create_test_env),
+        (rl_zoo3.record_video, "create_test_env", create_test_env),
+    ]
+    originals = [getattr(module, name) for module, name, _ in replaced]
+    for module, name, extension in replaced:
+        setattr(module, name, extension)
+    try:
+        yield managers
+    finally:
+        for (module, name, _), original in zip(replaced, originals, strict=True):
+            setattr(module, name, original)
+
+
 def register_zoo() -> None:
     """
-    Register our env ids, our algorithms (with their Optuna samplers) in ``rl_zoo3.utils.ALGOS``, our replay
-    buffer classes where the zoo resolves a yml's ``replay_buffer_class`` name, and the ``mt/`` task groups in the
-    zoo's env creation and evaluation.
-    Idempotent; must run before the zoo builds its argument parser (``--algo`` choices).
+    Register our env ids, and our algorithms (with their Optuna samplers) in the zoo's registries
+    (``rl_zoo3.utils.ALGOS``, ``HYPERPARAMS_SAMPLER``, ``HYPERPARAMS_CONVERTER``). Idempotent; must run before the zoo
+    builds its argument parser (``--algo`` choices). The rest of the extension is scoped to our commands, see
+    :func:`zoo_extension`.
     """
     register_envs()
-    # The zoo evaluates a yml's `replay_buffer_class: HerSequenceReplayBuffer` in its exp_manager's namespace.
-    for name in common.__all__:
-        setattr(rl_zoo3.exp_manager, name, getattr(common, name))
-    # mt/ task groups: one VecEnv with a column per task, evaluated per task (on other envs both are the zoo's own)
-    ExperimentManager._preprocess_hyperparams = preprocess_hyperparams  # type: ignore[method-assign]
-    ExperimentManager.create_envs = create_envs  # type: ignore[method-assign]
-    rl_zoo3.exp_manager.EvalCallback = MultitaskEvalCallback  # type: ignore[misc]
-    rl_zoo3.enjoy.create_test_env = create_test_env  # type: ignore[assignment]
-    rl_zoo3.record_video.create_test_env = create_test_env  # type: ignore[assignment]
     for name, algorithm in package_algorithms().items():
         ALGOS[name] = algorithm
         if name in SAMPLERS:

@@ -19,6 +19,7 @@ import numpy as np
 import optuna
 import pytest
 import yaml
+from stable_baselines3 import SAC
 
 import sb3_tdmpc
 from sb3_tdmpc.enjoy import split_load_overrides, with_load_overrides
@@ -268,8 +269,94 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
 
     result = train(*common, "-n", "100", "-i", str(run / "Pendulum-v1.zip"), "--save-replay-buffer", cwd=tmp_path)
     assert "Loading pretrained agent" in result.stdout and "Loading replay buffer" in result.stdout
-    assert_zoo_run(tmp_path / "logs" / algo / "Pendulum-v1_2", "Pendulum-v1")
+    continued = tmp_path / "logs" / algo / "Pendulum-v1_2"
+    assert_zoo_run(continued, "Pendulum-v1")
     assert f"Model, evaluations and logs: {Path('logs', algo, 'Pendulum-v1_2')}" in result.stdout
+    # the run goes on: its step count (100 steps more, no second seed phase), its evaluation schedule and record
+    with np.load(continued / "evaluations.npz") as log, np.load(run / "evaluations.npz") as first:
+        assert list(log["timesteps"]) == [100, 200, 300]
+        np.testing.assert_array_equal(log["results"][:2], first["results"])
+    model = SAC if algo == "sac" else getattr(sb3_tdmpc, algo.upper())
+    assert model.load(continued / "Pendulum-v1.zip").num_timesteps == 300
+
+
+def test_continuing_from_a_checkpoint_loads_its_replay_buffer(tmp_path: Path):
+    common = ["--algo", "tdmpc2", "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "-1", *TDMPC2_TINY]
+    train(*common, "-n", "120", "--save-freq", "60", "--save-replay-buffer", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_1"
+    assert (run / "rl_model_replay_buffer_60_steps.pkl").is_file()
+    (run / "replay_buffer.pkl").unlink()  # as after a crash: only the checkpoints are left
+    result = train(*common, "-n", "20", "-i", str(run / "rl_model_60_steps.zip"), cwd=tmp_path)
+    assert "Loading replay buffer rl_model_replay_buffer_60_steps.pkl" in result.stdout
+    model = sb3_tdmpc.TDMPC2.load(tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_2" / "Pendulum-v1.zip")
+    assert model.num_timesteps == 80
+    (run / "rl_model_replay_buffer_60_steps.pkl").unlink()
+    result = train(*common, "-n", "20", "-i", str(run / "rl_model_60_steps.zip"), cwd=tmp_path)
+    assert "with an empty replay buffer" in result.stderr
+
+
+def test_importing_the_package_changes_nothing_in_the_zoo():
+    import rl_zoo3.enjoy
+    import rl_zoo3.exp_manager
+    import rl_zoo3.train
+
+    from sb3_tdmpc.zoo import TDMPCExperimentManager, zoo_extension
+
+    zoo_argv(["--algo", "tdmpc2"])  # registers algorithms and envs: registries only
+    original = (rl_zoo3.train.ExperimentManager, rl_zoo3.enjoy.create_test_env, rl_zoo3.exp_manager.EvalCallback)
+    assert original[0] is rl_zoo3.exp_manager.ExperimentManager and original[2].__module__.startswith("stable_baselines3")
+    with zoo_extension() as managers:
+        assert rl_zoo3.train.ExperimentManager is not original[0]
+        assert rl_zoo3.enjoy.create_test_env is not original[1]
+        assert managers == []
+    assert (rl_zoo3.train.ExperimentManager, rl_zoo3.enjoy.create_test_env, rl_zoo3.exp_manager.EvalCallback) == original
+    assert issubclass(TDMPCExperimentManager, rl_zoo3.exp_manager.ExperimentManager)
+
+
+def test_no_module_assigns_into_the_zoo_or_sb3():
+    # Assignments to attributes of rl_zoo3 / stable_baselines3 modules or classes (a name imported from them,
+    # then `name.attr = ...` or setattr(name, ...)), anywhere but the one extension point, zoo.zoo_extension.
+    import ast
+
+    for path in sorted((REPO_ROOT / "sb3_tdmpc").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        imported = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                imported |= {
+                    alias.asname or alias.name
+                    for alias in node.names
+                    if alias.name.startswith(("rl_zoo3", "stable_baselines3"))
+                }
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith(("rl_zoo3", "stable_baselines3")):
+                imported |= {alias.asname or alias.name for alias in node.names}
+        scopes = [node for node in ast.walk(tree) if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)]
+        allowed = {
+            id(node) for scope in scopes if path.name == "zoo.py" and scope.name == "zoo_extension" for node in ast.walk(scope)
+        }
+        for node in ast.walk(tree):
+            if id(node) in allowed:
+                continue
+            targets = (
+                node.targets
+                if isinstance(node, ast.Assign)
+                else [node.target]
+                if isinstance(node, ast.AugAssign | ast.AnnAssign)
+                else []
+            )
+            for target in targets:
+                if isinstance(target, ast.Attribute):
+                    root = target.value
+                    while isinstance(root, ast.Attribute):
+                        root = root.value
+                    assert not (isinstance(root, ast.Name) and root.id in imported), (
+                        f"{path.name}:{node.lineno} assigns into {root.id}"
+                    )
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "setattr" and node.args:
+                first = node.args[0]
+                assert not (isinstance(first, ast.Name) and first.id in imported), (
+                    f"{path.name}:{node.lineno} setattr on {first.id}"
+                )
 
 
 def test_summary_names_this_run_while_another_run_starts_in_the_same_folder(tmp_path: Path, monkeypatch, capsys):

@@ -4,6 +4,7 @@ TD-MPC papers' protocol), and per task on a multitask env (:func:`~sb3_tdmpc.env
 """
 
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,12 +38,46 @@ class EvalAfterUpdatesCallback(EvalCallback):
 
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
-        self._due_at: tuple[int, int] | None = None  # (n_calls, num_timesteps) of the step the evaluation is due at
+        # (vec env steps of the model, num_timesteps) of the step the evaluation is due at
+        self._due_at: tuple[int, int] | None = None
         self._continue_training = True
+        # the model's vec env steps before this callback's first call: evaluations keep the model's schedule when a
+        # trained model goes on learning (learn(reset_num_timesteps=False))
+        self._calls_offset = 0
+
+    def continue_record(self, path: str | Path) -> None:
+        """
+        Start from the evaluations of an earlier run of the model (its ``evaluations.npz``): they are kept in this
+        callback's ``evaluations.npz``, up to the model's step when training starts.
+
+        :param path: the earlier run's ``evaluations.npz``
+        """
+        with np.load(path) as log:
+            self.evaluations_timesteps = log["timesteps"].tolist()
+            self.evaluations_results = log["results"].tolist()
+            self.evaluations_length = log["ep_lengths"].tolist()
+            self.evaluations_successes = log["successes"].tolist() if "successes" in log else []
+            self._continue_extra_record(log)
+
+    def _continue_extra_record(self, log: Any) -> None:
+        """Subclasses: take what they add to ``evaluations.npz`` from an earlier run's (see :meth:`continue_record`)."""
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self._calls_offset = self.model.num_timesteps // self.model.n_envs - self.n_calls
+        kept = sum(step <= self.model.num_timesteps for step in self.evaluations_timesteps)
+        for record in self._records():
+            del record[kept:]
+
+    def _records(self) -> list[list]:
+        """:return: the lists that hold one entry per evaluation"""
+        records = [self.evaluations_timesteps, self.evaluations_results, self.evaluations_length]
+        return records + ([self.evaluations_successes] if self.evaluations_successes else [])
 
     def _on_step(self) -> bool:
-        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            self._due_at = (self.n_calls, self.num_timesteps)
+        model_calls = self.n_calls + self._calls_offset
+        if self.eval_freq > 0 and model_calls % self.eval_freq == 0:
+            self._due_at = (model_calls, self.num_timesteps)
         continue_training, self._continue_training = self._continue_training, True
         return continue_training
 
@@ -117,6 +152,13 @@ class MultitaskEvalCallback(EvalAfterUpdatesCallback):
         if info.get("is_success") is not None:
             self._task_successes.setdefault(name, []).append(float(info["is_success"]))
             self.logger.record(f"eval/{name}/success_rate", float(np.mean(self._task_successes[name])))
+
+    def _continue_extra_record(self, log: Any) -> None:
+        if "episode_tasks" in log:
+            self.evaluations_tasks = log["episode_tasks"].tolist()
+
+    def _records(self) -> list[list]:
+        return super()._records() + ([self.evaluations_tasks] if self.evaluations_tasks else [])
 
     def _evaluate(self) -> bool:
         self._episode_tasks, self._task_returns, self._task_successes = [], {}, {}
