@@ -4,6 +4,9 @@
 #      agreement, compile=True);
 #   2. benchmarks/speed.py on the device: float32 and bfloat16 eager, then compile=True;
 #   3. a 20k-step dmc/cartpole-swingup-v0 training run (precision "auto") through the zoo: env steps/s and eval return;
+#   4. the TD-MPC2 replication (benchmarks/replication.py: dmc/reacher-easy-v0, cup-catch, walker-walk, 3 seeds each,
+#      100k steps, all 9 runs side by side) for as long as its time limit allows: the steps and eval return each run
+#      reached (its log folder, $OUT/replication, can be reported later with replication.py --plot-only);
 # then a summary table. Everything is written under $OUT (the device tool's output folder) or
 # benchmarks/results/device_check/. Each step has a time limit, so the script ends in time even if a step is slow.
 #
@@ -30,11 +33,14 @@ $python -c "import torch; print('torch', torch.__version__, '| cuda', torch.cuda
 if [[ $quick == 1 ]]; then
   sizes=(1); repeats=1; learn_steps=1; train_steps=300; eval_freq=300; eval_episodes=1
   train_params=(learning_starts:100 "policy_kwargs:dict(model_size=1)" num_samples:32 num_elites:8 num_pi_trajs:4 iterations:2 batch_size:32)
-  limits=(120 300 0 240)   # tests, speed, compile (skipped), training
+  replication_args=(--tasks reacher-easy --seeds 1 --steps 200 --eval-freq 100 --eval-episodes 1 --jobs 1
+    --algo-args tdmpc2 "-params ${train_params[*]} buffer_size:1000")
+  limits=(120 300 0 240 180)   # tests, speed, compile (skipped), training, replication
 else
   sizes=(1 5); repeats=5; learn_steps=20; train_steps=20000; eval_freq=5000; eval_episodes=3
   train_params=()
-  limits=(90 150 150 270)
+  replication_args=(--seeds 3 --jobs 9)
+  limits=(60 120 120 150 120)  # 570 s in all: within one 10-minute call of the device tool
 fi
 
 echo "== 1. CUDA-marked tests"
@@ -61,14 +67,20 @@ train_status=$?
 train_seconds=$(($(date +%s) - start))
 tail -3 "$out/train.log"
 
+echo "== 4. TD-MPC2 replication on $device (stops at its time limit: ${limits[4]} s)"
+timeout "${limits[4]}" $python benchmarks/replication.py --algo tdmpc2 --baselines "${replication_args[@]}" \
+  -f "$out/replication" --train-args "--device $device" --output "$out/replication.json" > "$out/replication.log" 2>&1
+replication_status=$?
+tail -4 "$out/replication.log"
+
 echo "== summary"
-$python - "$out" "$device" "$tests_status" "$train_status" "$train_seconds" "$train_steps" <<'EOF'
+$python - "$out" "$device" "$tests_status" "$train_status" "$train_seconds" "$train_steps" "$replication_status" <<'EOF'
 import json, sys
 from pathlib import Path
 
 import numpy as np
 
-out, device, tests_status, train_status, seconds, steps = sys.argv[1:]
+out, device, tests_status, train_status, seconds, steps, replication_status = sys.argv[1:]
 rows = [("CUDA tests", "passed" if tests_status == "0" else f"exit status {tests_status} (see tests.log)")]
 for name in (f"speed_{device}.json", f"speed_{device}_compile.json"):
     path = Path(out) / name
@@ -92,6 +104,12 @@ status += f"; {done} of {steps} env steps in {seconds} s wall ({done / int(secon
 rows.append(("training", status))
 curve = ", ".join(f"step {int(t)}: {r.mean():.0f}" for t, r in zip(data["timesteps"], data["results"])) if data is not None else ""
 rows.append(("training eval return", curve or "no evaluation finished"))
+replication = "finished" if replication_status == "0" else f"stopped by its time limit (exit {replication_status})"
+rows.append(("replication", replication + ", see replication.log"))
+for path in sorted(Path(out, "replication").glob("tdmpc2/*/evaluations.npz")):
+    with np.load(path) as log:
+        last = f"step {int(log['timesteps'][-1])}: {log['results'][-1].mean():.0f}" if len(log["timesteps"]) else "none"
+    rows.append((f"replication {path.parent.name}", f"last evaluation {last}"))
 width = max(len(name) for name, _ in rows)
 for name, value in rows:
     print(f"{name:<{width}}  {value}")

@@ -45,6 +45,8 @@ def test_device_check_dry_run_on_cpu(tmp_path):
     assert ("size 1 bfloat16 eager" in summary) == native_bfloat16("cpu")
     assert re.search(r"training +finished; 300 of 300 env steps", summary)
     assert re.search(r"training eval return +step 300: -?\d+", summary)
+    assert re.search(r"replication +finished", summary)
+    assert re.search(r"replication dmc-reacher-easy-v0_1 +last evaluation step 200: \d+", summary)
     for name in ("speed_cpu.json", "tests.log", "train.log", "device.txt"):
         assert (tmp_path / name).is_file(), name
 
@@ -235,3 +237,86 @@ def test_machine_summary_says_what_auto_precision_computes_in(monkeypatch):
         summary = hardware.machine_summary("cpu")
         assert summary["auto_precision"] == expected and summary["native_bfloat16"] is native
         assert summary["device"] == "cpu" and summary["cpus"] == os.cpu_count() and summary["cpu"]
+
+
+def load_benchmark(name: str):
+    """Import ``benchmarks/<name>.py`` as a module."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_replication_run(log_folder: Path, algo: str, run_id: int, task: str, returns: list[float], repeat: int) -> None:
+    """A zoo run folder of ``dmc/<task>-v0`` at ``repeat``: evaluations every 5000 agent steps with ``returns``."""
+    env_name = f"dmc-{task}-v0"
+    run = log_folder / algo / f"{env_name}_{run_id}"
+    (run / env_name).mkdir(parents=True)
+    results = np.repeat(np.array(returns)[:, None], 10, axis=1)
+    timesteps = 5000 * np.arange(1, len(returns) + 1)
+    np.savez(run / "evaluations", timesteps=timesteps, results=results, ep_lengths=np.full(results.shape, 250))
+    args = collections.OrderedDict(eval_episodes=10, eval_freq=5000, n_eval_envs=1, n_timesteps=10000, seed=run_id - 1)
+    (run / env_name / "args.yml").write_text(yaml.dump(args))
+    config = collections.OrderedDict(env_kwargs={"action_repeat": repeat}, n_timesteps=125000, policy="MlpPolicy")
+    (run / env_name / "config.yml").write_text(yaml.dump(config))
+
+
+def test_replication_report_against_the_published_seeds(tmp_path, capsys, monkeypatch):
+    replication = load_benchmark("replication")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    # cup-catch, official seeds at 20k / 40k env steps: 387 31 42 549 870 (mean 375.8) / 959 914 950 940 891 (930.8)
+    for run_id, returns in enumerate([[300.0, 900.0], [500.0, 950.0]], start=1):
+        write_replication_run(logs, "tdmpc", run_id, "cup-catch", returns, repeat=4)
+        write_replication_run(logs, "sac", run_id, "cup-catch", [10.0, 20.0], repeat=4)
+    output = Path("replication.json")
+    arguments = ["--algo", "tdmpc", "--tasks", "cup-catch", "--seeds", "2", "-f", str(logs), "--plot-only"]
+    replication.main([*arguments, "--output", str(output)])
+    result = json.loads(output.read_text())
+    report = result["tasks"]["cup-catch"]
+    assert report["steps"] == [20000, 40000] and report["step_unit"] == "env"  # 5000 and 10000 agent steps x 4
+    np.testing.assert_allclose(report["ours"]["tdmpc"]["at_published_steps"], [[300, 900], [500, 950]])
+    np.testing.assert_allclose(np.mean(report["authors_at_published_steps"], axis=0), [375.8, 930.8])
+    assert report["mean_within_authors_seeds"]["tdmpc"] == [True, True]  # 400 in [31, 870], 925 in [891, 959]
+    aggregate = result["aggregate"]["40000"]
+    assert aggregate["ours:tdmpc"]["iqm"] == pytest.approx(0.925)  # the mean of 0.9 and 0.95 (two values)
+    lower, upper = aggregate["ours:tdmpc"]["ci"]
+    assert 0.9 <= lower <= 0.925 <= upper <= 0.95
+    assert aggregate["paper"]["iqm"] == pytest.approx(np.mean([0.914, 0.94, 0.95]))  # the middle of 5 seeds
+    assert "python -m sb3_tdmpc.compare --algos tdmpc sac --env dmc/cup-catch-v0" in result["compare_commands"]["cup-catch"]
+    assert "--env-kwargs action_repeat:4" in result["compare_commands"]["cup-catch"]  # SAC at TD-MPC's action repeat
+    assert (
+        "| cup-catch | 40,000 | 925 [900, 950] (n=2) | 20 [20, 20] (n=2) | 931 [891, 959] (n=5) | yes |"
+        in capsys.readouterr().out
+    )
+    assert str(tmp_path) not in output.read_text()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("dm_control") is None, reason="needs dm_control (pip install sb3-tdmpc[envs])")
+def test_replication_command_dry_run(tmp_path):
+    tiny = "-params policy_kwargs:dict(model_size=1) num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1 batch_size:16"
+    tiny += " learning_starts:100 buffer_size:1000"
+    command = [sys.executable, str(ROOT / "benchmarks" / "replication.py"), "--algo", "tdmpc2", "--tasks", "reacher-easy"]
+    command += ["--seeds", "1", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1", "-f", "logs"]
+    command += ["--algo-args", "tdmpc2", tiny, "--algo-args", "sac", "-params learning_starts:100 batch_size:16"]
+    command += ["--output", "replication.json"]
+    env = {**os.environ, "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
+    result = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    report = json.loads((tmp_path / "replication.json").read_text())["tasks"]["reacher-easy"]
+    assert report["ours"]["tdmpc2"]["steps"] == report["ours"]["sac"]["steps"] == [100, 200]
+    assert report["steps"] == []  # the first published point is at 100k steps
+    assert "no published evaluation point within 200 steps" in result.stdout
+    assert (tmp_path / "logs" / "compare" / "reacher-easy" / "learning_curves.png").is_file()
+
+
+def test_an_evaluation_within_an_episode_after_a_published_point_matches_it():
+    replication = load_benchmark("replication")
+    from sb3_tdmpc.compare import Curves
+
+    # evaluations at 21000 (after the episode that began at 20k, as the official code evaluates) and at 40000
+    curves = Curves("tdmpc", np.array([21000, 40000]), np.array([[300.0, 900.0]]))
+    values = replication.values_at_published_steps(curves, [20000, 30000, 40000, 60000], episode_steps=1000)
+    np.testing.assert_allclose(values[0, [0, 2]], [300.0, 900.0])
+    assert values[0, 1] == pytest.approx(300 + 600 * 9 / 19)  # between evaluations: interpolated
+    assert np.isnan(values[0, 3])  # not reached

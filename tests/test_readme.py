@@ -88,7 +88,9 @@ def with_budget(tokens: list[str], algo: str) -> list[str]:
 
 
 def compared_algos(tokens: list[str]) -> list[str]:
-    """The --algos of a compare or learning benchmark command."""
+    """The --algos of a compare or learning benchmark command (the --algo of a replication command)."""
+    if "--algo" in tokens:
+        return [tokens[tokens.index("--algo") + 1]]
     if "--algos" not in tokens:
         return DEFAULT_ALGOS
     following = tokens[tokens.index("--algos") + 1 :]
@@ -213,6 +215,14 @@ def cut(command: str, output: Path) -> list[str] | None:
         for flag, value in cuts.items():
             tokens = set_flag(tokens, flag, value)
         return set_flag(tokens, "--output", str(output / "adaptation.json"))
+    if module == "benchmarks/replication.py":
+        # --steps counts simulator steps for TD-MPC (action repeat 4 on its default tasks): 40 agent steps either way
+        algo = compared_algos(tokens)[0] if "--algo" in tokens else "tdmpc"
+        cuts = {"--steps": "160" if algo == "tdmpc" else "40", "--seeds": "1", "--eval-freq": "40", "--eval-episodes": "1"}
+        for flag, value in cuts.items():
+            tokens = set_flag(tokens, flag, value)
+        tokens = with_algo_args_budgets(tokens) if "--algo" in tokens else [*tokens, "--algo", algo]
+        return set_flag(tokens, "--output", str(output / "replication.json"))
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
             tokens = set_flag(tokens, flag, value)
