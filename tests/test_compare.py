@@ -286,3 +286,37 @@ def test_runs_at_another_action_repeat_are_drawn_in_simulator_steps(tmp_path: Pa
     row = next(line for line in results.splitlines() if line.startswith("| TD-MPC official repo (paper)"))
     assert "375.8 [" in row and "930.8 [" in row
     assert "**The runs used different environment settings" not in results
+
+
+def test_run_files_are_read_without_running_code_from_them(tmp_path: Path):
+    run = write_zoo_run(tmp_path / "logs", "sac", 1, [-1500.0], seed=0)
+    marker = tmp_path / "ran"
+    config = run / ENV_ID / "config.yml"
+    crafted = f"!!python/object/apply:os.system [touch {marker}]\n"
+    config.write_text(
+        config.read_text().replace(
+            "- - policy", f"- - train_freq\n    - !!python/tuple [1, episode]\n  - - evil\n    - {crafted}  - - policy"
+        )
+    )
+    from sb3_tdmpc.compare import saved_yaml
+
+    loaded = saved_yaml(run, "config.yml")
+    assert not marker.exists()
+    assert loaded["train_freq"] == (1, "episode") and loaded["evil"] == "<python/object/apply:os.system>"
+    assert loaded["n_timesteps"] == 5000.0 and loaded["policy"] == "MlpPolicy"
+    main(
+        [
+            "--algos",
+            "sac",
+            "--env",
+            ENV_ID,
+            "-f",
+            str(tmp_path / "logs"),
+            "--plot-only",
+            "--seeds",
+            "1",
+            "-o",
+            str(tmp_path / "out"),
+        ]
+    )
+    assert not marker.exists()

@@ -11,9 +11,9 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
 import sb3_tdmpc.common.base as base_module
-from sb3_tdmpc import TDMPC2
+from sb3_tdmpc import TDMPC, TDMPC2
 from sb3_tdmpc.common.buffers import sequence_buffer_nbytes
-from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs
+from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs, small_tdmpc_kwargs
 
 
 class DiscreteActionEnv(gym.Env):
@@ -95,11 +95,32 @@ def test_buffer_too_small_for_a_window():
         (dict(policy_kwargs=dict(model_size=1, vmin=5.0, vmax=-5.0)), r"vmin=5.0 must be below vmax=-5.0"),
         (dict(optimize_memory_usage=True), r"optimize_memory_usage=True.*use optimize_memory_usage=False"),
         (dict(precision="float16"), r"precision='float16': choose one of"),
+        (dict(grad_clip_norm=-1), r"grad_clip_norm=-1: use a number > 0"),
+        (dict(grad_clip_norm=0), r"grad_clip_norm=0: use a number > 0"),
+        (dict(enc_lr_scale=-1), r"enc_lr_scale=-1: use a number >= 0"),
+        (dict(batch_size=0), r"batch_size=0: use an integer >= 1"),
     ],
 )
 def test_impossible_settings(kwargs, message):
     with pytest.raises(ValueError, match=message):
         TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(**kwargs))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message", [(dict(grad_clip_norm=-1), "grad_clip_norm=-1"), (dict(batch_size=0), "batch_size=0")]
+)
+def test_impossible_tdmpc_settings(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        TDMPC("MlpPolicy", "Pendulum-v1", **small_tdmpc_kwargs(**kwargs))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_observation_in_predict(bad):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    obs = np.array([[0.0, 1.0, bad]], np.float32)
+    with pytest.raises(ValueError, match=r"NaN or infinite values, at index \[0, 2\].*VecCheckNan"):
+        model.predict(obs)
+    model.predict(np.zeros((1, 3), np.float32))  # finite observations still plan
 
 
 def test_wrong_state_shape_in_predict():

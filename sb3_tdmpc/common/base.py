@@ -42,6 +42,8 @@ SETTING_RANGES = {
     "rho": ("a number in (0, 1]", lambda v: 0 < v <= 1),
     "learning_starts": ("an integer >= 0", lambda v: v >= 0 and float(v).is_integer()),
     "iterations": ("an integer >= 1", lambda v: v >= 1 and float(v).is_integer()),
+    "batch_size": ("an integer >= 1 (windows per update)", lambda v: v >= 1 and float(v).is_integer()),
+    "grad_clip_norm": ("a number > 0 (the largest gradient norm of an update)", lambda v: v > 0),
 }
 
 
@@ -211,6 +213,8 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer) or self.horizon < 1:
             raise ValueError(f"horizon={self.horizon!r} must be an integer >= 1.")
         for setting, (expected, valid) in SETTING_RANGES.items():
+            if not hasattr(self, setting) and setting not in self.AUTO_SETTINGS:
+                continue  # a setting this algorithm does not have
             value = self._user_setting(setting)
             if value == "auto" and setting in self.AUTO_SETTINGS:
                 continue

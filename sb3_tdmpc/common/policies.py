@@ -122,6 +122,25 @@ class PriorAction(NamedTuple):
     std: th.Tensor  # its spread, bounded like the planner's std: stored as the planner statistics, (n, action_dim)
 
 
+def check_finite_observation(observation: np.ndarray | dict[str, np.ndarray]) -> None:
+    """
+    Refuse NaN or infinite observations: a world model encodes them into a latent of NaN, and planning on it returns
+    an action that looks valid (the planner's fallback) but means nothing.
+
+    :param observation: the observation(s) given to ``predict`` (an array, or a dict of arrays)
+    """
+    values = observation.items() if isinstance(observation, dict) else [("", observation)]
+    for key, value in values:
+        array = np.asarray(value)
+        if array.dtype.kind in "fc" and not np.isfinite(array).all():
+            where = f" (key {key!r})" if key else ""
+            raise ValueError(
+                f"predict() got an observation{where} with NaN or infinite values, at index "
+                f"{np.argwhere(~np.isfinite(array))[0].tolist()}: check the env (VecCheckNan finds where they appear) "
+                "or normalize the observations (VecNormalize)."
+            )
+
+
 class PlanningPolicy(BasePolicy):
     """
     Base of the TD-MPC family's policies: a latent world model (``world_model``, with ``encode`` and the planner's
@@ -262,6 +281,7 @@ class PlanningPolicy(BasePolicy):
             raise ValueError(
                 "predict() got an (obs, info) tuple: pass the observation only (Gymnasium's reset returns obs, info)."
             )
+        check_finite_observation(observation)
         obs_tensor, vectorized_env = self.obs_to_tensor(observation)
         first = next(iter(obs_tensor.values())) if isinstance(obs_tensor, dict) else obs_tensor
         return obs_tensor, vectorized_env, self.warm_start_from_state(state, first.shape[0], episode_start)
