@@ -5,8 +5,8 @@ Every zoo flag works as in ``python -m rl_zoo3.enjoy``; the defaults differ: ``-
 (the folder ``sb3_tdmpc.train`` writes to). TDMPC2 plans with MPPI at every step; ``enjoy`` passes the planner's
 warm start through ``predict``'s ``state`` like an LSTM state.
 
-One flag is added to the zoo's: ``-params key:value ...`` (``--hyperparams``, values evaluated as by ``train``'s
-``-params``) changes attributes of the loaded model, passed to its ``load``: ``-params mpc:False`` evaluates TDMPC2's
+One flag is added to the zoo's: ``-params key:value ...`` (``--hyperparams``, values are Python literals) changes
+attributes of the loaded model, passed to its ``load``: ``-params mpc:False`` evaluates TDMPC2's
 policy prior without planning, ``-params planner:"'cem'"`` plans with CEM.
 
 Example (``MUJOCO_GL=egl`` on a headless machine)::
@@ -16,11 +16,12 @@ Example (``MUJOCO_GL=egl`` on a headless machine)::
 """
 
 import argparse
+import ast
 import sys
 from typing import Any
 
 from rl_zoo3.enjoy import enjoy
-from rl_zoo3.utils import ALGOS, StoreDict
+from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_tdmpc.envs import MULTITASK_GROUPS
@@ -29,15 +30,29 @@ from sb3_tdmpc.zoo import zoo_argv, zoo_extension
 
 def split_load_overrides(argv: list[str]) -> tuple[list[str], dict[str, Any]]:
     """
-    Take ``-params key:value ...`` out of an enjoy command line (the zoo's ``enjoy`` has no such flag).
+    Take ``-params key:value ...`` out of an enjoy command line (the zoo's ``enjoy`` has no such flag). The values are
+    Python literals (``mpc:False``, ``planner:'cem'``, ``iterations:8``), read with ``ast.literal_eval``: nothing on
+    the command line is run as code.
 
     :param argv: command line arguments without the program name
     :return: the other arguments, in their order, and the attributes to set on the loaded model
     """
     parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    parser.add_argument("-params", "--hyperparams", nargs="+", action=StoreDict, default={})
+    parser.add_argument("-params", "--hyperparams", nargs="+", default=[])
     known, others = parser.parse_known_args(argv)
-    return others, known.hyperparams
+    overrides = {}
+    for pair in known.hyperparams:
+        key, separator, value = pair.partition(":")
+        if not separator or not key:
+            raise ValueError(f"enjoy -params {pair!r}: write key:value, e.g. mpc:False or planner:'cem'.")
+        try:
+            overrides[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError) as error:
+            raise ValueError(
+                f"enjoy -params {pair!r}: the value must be a Python literal (a number, True/False, None, a quoted "
+                f"string such as planner:\"'cem'\", a list or dict of those)."
+            ) from error
+    return others, overrides
 
 
 def with_load_overrides(algorithm: type[BaseAlgorithm], overrides: dict[str, Any]) -> type[BaseAlgorithm]:

@@ -460,6 +460,9 @@ def test_enjoy_load_overrides(tmp_path: Path):
     assert others == ["--env", "Pendulum-v1", "--no-render", "-n", "5", "-P"]
     assert overrides == {"mpc": False, "planner": "cem"}
     assert split_load_overrides(["--env", "Pendulum-v1"]) == (["--env", "Pendulum-v1"], {})
+    for bad in ("planner:__import__('os').system('true')", "planner", "planner:cem"):
+        with pytest.raises(ValueError, match="enjoy -params"):
+            split_load_overrides(["-params", bad])
     sb3_tdmpc.TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs()).save(tmp_path / "model")
     loaded = with_load_overrides(sb3_tdmpc.TDMPC2, overrides).load(tmp_path / "model", device="cpu")
     assert type(loaded) is sb3_tdmpc.TDMPC2
