@@ -167,14 +167,7 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel")
     parser.add_argument("-f", "--log-folder", default="logs/benchmarks")
-    parser.add_argument(
-        "--algo-args",
-        nargs=2,
-        action="append",
-        default=[],
-        metavar=("ALGO", "ARGS"),
-        help='extra train flags of one algorithm, e.g. tdmpc2 "-params policy_kwargs:dict(model_size=1)"',
-    )
+    compare.add_algo_args_argument(parser)
     parser.add_argument("--precisions", nargs="+", choices=list(PRECISIONS), help="train tdmpc2 once per precision")
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")

@@ -72,14 +72,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel")
     parser.add_argument("-f", "--log-folder", default="logs/replication")
     parser.add_argument("--train-args", default="", help='extra train flags of every run, e.g. "--device cuda"')
-    parser.add_argument(
-        "--algo-args",
-        nargs=2,
-        action="append",
-        default=[],
-        metavar=("ALGO", "ARGS"),
-        help="extra train flags of one algorithm (repeatable)",
-    )
+    compare.add_algo_args_argument(parser)
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/replication_<algo>.json)")
     args = parser.parse_args(argv)

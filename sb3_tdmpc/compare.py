@@ -131,6 +131,18 @@ class StepAxis:
         return f"{unit}; action repeat of the runs: {repeats}."
 
 
+def add_algo_args_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--algo-args ALGO ARGS`` (repeatable): extra train flags of one algorithm, as a list of (algo, flags)."""
+    parser.add_argument(
+        "--algo-args",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("ALGO", "ARGS"),
+        help='Extra train flags for one algorithm (repeatable), e.g. --algo-args tdmpc2 "-params horizon:5"',
+    )
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     parser.add_argument("--algos", nargs="+", default=["tdmpc2", "sac"], help="Algorithms to compare (zoo names)")
@@ -152,14 +164,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--verbose", type=int, default=1, help="Verbosity of the training runs")
     parser.add_argument("--jobs", type=int, default=1, help="Runs trained in parallel (each gets cpu_count // jobs threads)")
     parser.add_argument("--train-args", default="", help='Extra train flags for every algorithm, e.g. "--num-threads 1"')
-    parser.add_argument(
-        "--algo-args",
-        nargs=2,
-        action="append",
-        default=[],
-        metavar=("ALGO", "ARGS"),
-        help='Extra train flags for one algorithm (repeatable), e.g. --algo-args tdmpc2 "-params horizon:5"',
-    )
+    add_algo_args_argument(parser)
     parser.add_argument("--plot-only", action="store_true", help="Do not train: use the latest --seeds runs of each algorithm")
     parser.add_argument("--metric", choices=["auto", "reward", "success"], default="auto", help="auto: success when logged")
     parser.add_argument(
