@@ -138,6 +138,23 @@ def cut_learning(tokens: list[str], module: str, output: Path) -> list[str]:
     return set_flag(tokens, "--output", str(output / "learning.json"))
 
 
+def cut_replication(tokens: list[str], output: Path) -> list[str]:
+    """A replication command with a cut budget, on one of its tasks."""
+    # --steps counts simulator steps for TD-MPC (action repeat 4 on its default tasks): 40 agent steps either way
+    algo = compared_algos(tokens)[0] if "--algo" in tokens else "tdmpc"
+    cuts = {"--steps": "160" if algo == "tdmpc" else "40", "--seeds": "1", "--eval-freq": "40", "--eval-episodes": "1"}
+    for flag, value in cuts.items():
+        tokens = set_flag(tokens, flag, value)
+    tokens = with_algo_args_budgets(tokens) if "--algo" in tokens else [*tokens, "--algo", algo]
+    if "--tasks" in tokens:  # the first task of the command's
+        start = tokens.index("--tasks") + 1
+        end = next((i for i in range(start, len(tokens)) if tokens[i].startswith("-")), len(tokens))
+        tokens = [*tokens[: start + 1], *tokens[end:]]
+    else:
+        tokens += ["--tasks", "reacher-easy"]
+    return set_flag(tokens, "--output", str(output / "replication.json"))
+
+
 def runs_here(command: str) -> bool:
     """False for the README's install lines, exports and its test command."""
     tokens = shlex.split(command)
@@ -216,13 +233,7 @@ def cut(command: str, output: Path) -> list[str] | None:
             tokens = set_flag(tokens, flag, value)
         return set_flag(tokens, "--output", str(output / "adaptation.json"))
     if module == "benchmarks/replication.py":
-        # --steps counts simulator steps for TD-MPC (action repeat 4 on its default tasks): 40 agent steps either way
-        algo = compared_algos(tokens)[0] if "--algo" in tokens else "tdmpc"
-        cuts = {"--steps": "160" if algo == "tdmpc" else "40", "--seeds": "1", "--eval-freq": "40", "--eval-episodes": "1"}
-        for flag, value in cuts.items():
-            tokens = set_flag(tokens, flag, value)
-        tokens = with_algo_args_budgets(tokens) if "--algo" in tokens else [*tokens, "--algo", algo]
-        return set_flag(tokens, "--output", str(output / "replication.json"))
+        return cut_replication(tokens, output)
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
             tokens = set_flag(tokens, flag, value)
