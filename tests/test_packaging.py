@@ -21,3 +21,15 @@ def test_replay_buffers_are_importable_from_common():
 
     assert issubclass(HerSequenceReplayBuffer, DictSequenceReplayBuffer)
     assert sb3_tdmpc.HerSequenceReplayBuffer is HerSequenceReplayBuffer and SequenceReplayBuffer.__module__.endswith("buffers")
+
+
+def test_layers_import_downwards_only():
+    # the import-linter contract of setup.cfg: envs <- common <- tdmpc / tdmpc2 (independent) <- commands
+    import subprocess
+    import sys
+
+    root = PACKAGE_ROOT.parent
+    command = [sys.executable, "-c", "from importlinter.cli import lint_imports_command; lint_imports_command()"]
+    result = subprocess.run(command, cwd=root, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    assert "1 kept, 0 broken" in result.stdout
