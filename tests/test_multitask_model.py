@@ -14,7 +14,7 @@ from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.buffers import DictSequenceReplayBufferSamples
 from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan, rollout_return
-from sb3_tdmpc.common.world_model import TaskConditionedModel, WorldModel
+from sb3_tdmpc.tdmpc2.world_model import TaskConditionedModel, WorldModel
 from sb3_tdmpc.envs import make_multitask_vec_env
 from tests.conftest import small_kwargs
 from tests.test_math import BINS, reference_q_head

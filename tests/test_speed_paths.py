@@ -10,7 +10,7 @@ import torch as th
 import torch.nn.functional as F
 
 import sb3_tdmpc.common.layers as layers
-import sb3_tdmpc.common.world_model as world_model_module
+import sb3_tdmpc.tdmpc2.world_model as world_model_module
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.distributional import two_hot_inv
 from sb3_tdmpc.common.layers import (

@@ -1,6 +1,6 @@
 """
 MPPI (or CEM) planning in the latent space of a world model (all environments in one batched call), for both
-TD-MPC2 (:class:`~sb3_tdmpc.common.world_model.WorldModel`) and TD-MPC (:class:`~sb3_tdmpc.tdmpc.policies.TOLD`):
+TD-MPC2 (:class:`~sb3_tdmpc.tdmpc2.world_model.WorldModel`) and TD-MPC (:class:`~sb3_tdmpc.tdmpc.world_model.TOLD`):
 the planner only needs the small :class:`PlanningModel` interface, and TD-MPC's additions (momentum on the mean, a
 horizon and a std floor that follow schedules) are options of the same loop.
 """
@@ -140,7 +140,7 @@ class PlanningModel(Protocol):
     other in ``next`` and ``predicted_reward`` (a latent (n, 1, latent_dim) shared by actions (n, k, action_dim)).
     :func:`plan` passes every latent with the environment as its first dimension, (n_envs, ..., latent_dim), so that a
     multitask model can condition each environment on its own task
-    (:class:`~sb3_tdmpc.common.world_model.TaskConditionedModel`).
+    (:class:`~sb3_tdmpc.tdmpc2.world_model.TaskConditionedModel`).
     """
 
     action_dim: int

@@ -18,7 +18,8 @@ from sb3_tdmpc.common.prioritized import (
     PrioritizedSequenceReplayBuffer,
     importance_weights,
 )
-from sb3_tdmpc.tdmpc.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPCPolicy, frozen
+from sb3_tdmpc.tdmpc.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPCPolicy
+from sb3_tdmpc.tdmpc.world_model import frozen
 
 # The official seed_steps, and the bounds of the "auto" rule for short episodes.
 OFFICIAL_SEED_STEPS = 5000

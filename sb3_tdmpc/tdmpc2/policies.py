@@ -22,7 +22,7 @@ from sb3_tdmpc.common.policies import (
     with_fused_step,
 )
 from sb3_tdmpc.common.precision import reuse_weight_casts
-from sb3_tdmpc.common.world_model import PolicySample, TaskConditionedModel, WorldModel
+from sb3_tdmpc.tdmpc2.world_model import PolicySample, TaskConditionedModel, WorldModel
 from sb3_tdmpc.envs.multitask import OBSERVATION_KEY, TASK_KEY, is_multitask_space
 
 # enc_dim / mlp_dim / latent_dim / num_enc_layers / num_q of the published model sizes (millions of parameters).
