@@ -46,13 +46,26 @@ def split_load_overrides(argv: list[str]) -> tuple[list[str], dict[str, Any]]:
         if not separator or not key:
             raise ValueError(f"enjoy -params {pair!r}: write key:value, e.g. mpc:False or planner:'cem'.")
         try:
-            overrides[key] = ast.literal_eval(value)
+            overrides[key] = literal_value(value)
         except (ValueError, SyntaxError) as error:
             raise ValueError(
                 f"enjoy -params {pair!r}: the value must be a Python literal (a number, True/False, None, a quoted "
-                f"string such as planner:\"'cem'\", a list or dict of those)."
+                f"string such as planner:\"'cem'\", a list or dict of those, or dict(key=literal, ...))."
             ) from error
     return others, overrides
+
+
+def literal_value(text: str) -> Any:
+    """
+    :param text: a Python literal, or ``dict(key=literal, ...)`` (the form the zoo's yml files use for dicts)
+    :return: its value, computed without running any code
+    """
+    node = ast.parse(text.strip(), mode="eval").body
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
+        if any(keyword.arg is None for keyword in node.keywords):
+            raise ValueError(f"{text!r}: dict(**...) is not a literal")
+        return {keyword.arg: ast.literal_eval(keyword.value) for keyword in node.keywords}
+    return ast.literal_eval(node)
 
 
 def with_load_overrides(algorithm: type[BaseAlgorithm], overrides: dict[str, Any]) -> type[BaseAlgorithm]:

@@ -65,11 +65,35 @@ def run_summary(arguments: list[str], seconds: float, run: Path | None) -> str |
     return "\n".join(lines)
 
 
+def check_params(arguments: list[str]) -> None:
+    """
+    Refuse a malformed ``-params key:value`` before the zoo evaluates it (it would stop with a bare ``SyntaxError``).
+
+    :param arguments: the train command line
+    """
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("-params", "--hyperparams", nargs="+", default=[])
+    for pair in parser.parse_known_args(arguments)[0].hyperparams:
+        key, separator, value = pair.partition(":")
+        if not separator or not key:
+            raise ValueError(
+                f'-params {pair!r}: write key:value, e.g. learning_rate:3e-4 or "policy_kwargs:dict(model_size=1)".'
+            )
+        try:
+            compile(value, "<-params>", "eval")
+        except SyntaxError as error:
+            raise ValueError(
+                f"-params {pair!r}: {value!r} is not a Python expression ({error.msg}); strings need quotes, e.g. "
+                f"planner:\"'cem'\"."
+            ) from None
+
+
 def main(argv: list[str] | None = None) -> None:
     """
     :param argv: command line arguments without the program name (default: ``sys.argv[1:]``)
     """
     arguments = zoo_argv(sys.argv[1:] if argv is None else argv)
+    check_params(arguments)
     sys.argv = [sys.argv[0], *arguments]
     start = time.perf_counter()
     with zoo_extension() as managers:

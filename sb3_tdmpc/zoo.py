@@ -101,8 +101,27 @@ def sample_tdmpc2_params(trial: optuna.Trial, n_actions: int, n_envs: int, addit
     return convert_tdmpc2_params(trial.params)
 
 
-SAMPLERS = {"tdmpc2": sample_tdmpc2_params}
-CONVERTERS = {"tdmpc2": convert_tdmpc2_params}
+def sample_tdmpc_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Optuna sampler for TDMPC, around the official defaults: the learning rate, batch size, longest planning horizon,
+    number of MPPI samples and of elites.
+
+    :param trial: the Optuna trial
+    :param n_actions: action dimension (unused, part of the zoo's sampler signature)
+    :param n_envs: number of training envs (unused)
+    :param additional_args: the zoo's extra arguments (unused)
+    :return: keyword arguments for ``TDMPC``
+    """
+    trial.suggest_float("learning_rate", 1e-4, 3e-3, log=True)
+    trial.suggest_categorical("batch_size", [256, 512, 1024])
+    trial.suggest_int("horizon", 3, 7)
+    trial.suggest_categorical("num_samples", [256, 512, 1024])
+    trial.suggest_categorical("num_elites", [16, 32, 64])
+    return dict(trial.params)
+
+
+SAMPLERS = {"tdmpc2": sample_tdmpc2_params, "tdmpc": sample_tdmpc_params}
+CONVERTERS = {"tdmpc2": convert_tdmpc2_params, "tdmpc": dict}
 
 
 def package_algorithms() -> dict[str, type[BaseAlgorithm]]:

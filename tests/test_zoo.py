@@ -154,6 +154,32 @@ def test_tdmpc2_sampler():
     assert sampled["policy_kwargs"]["model_size"] in (1, 5, 19) and 2 <= sampled["horizon"] <= 5
 
 
+def test_malformed_params_are_named():
+    from sb3_tdmpc.train import check_params, main
+
+    check_params(["-params", "learning_rate:3e-4", "planner:'cem'", "policy_kwargs:dict(model_size=1)"])
+    with pytest.raises(ValueError, match=r"-params 'batch_size:\(256': '\(256' is not a Python expression"):
+        main(["--env", "Pendulum-v1", "-params", "batch_size:(256"])
+    with pytest.raises(ValueError, match=r"-params 'batch_size': write key:value"):
+        check_params(["-params", "batch_size"])
+
+
+def test_tdmpc_sampler():
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+    from sb3_tdmpc.zoo import sample_tdmpc_params
+
+    params = {"learning_rate": 1e-3, "batch_size": 512, "horizon": 5, "num_samples": 512, "num_elites": 64}
+    assert sample_tdmpc_params(optuna.trial.FixedTrial(params), n_actions=2, n_envs=1, additional_args={}) == params
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for _ in range(20):
+        sampled = sample_tdmpc_params(study.ask(), n_actions=2, n_envs=1, additional_args={})
+        assert sampled["num_elites"] <= sampled["num_samples"] and 3 <= sampled["horizon"] <= 7
+        sb3_tdmpc.TDMPC("MlpPolicy", "Pendulum-v1", **sampled, _init_setup_model=False)  # valid settings
+    zoo_argv([])
+    assert HYPERPARAMS_SAMPLER["tdmpc"] is sample_tdmpc_params and HYPERPARAMS_CONVERTER["tdmpc"](params) == params
+
+
 def test_yml_files_cover_the_same_env_ids():
     assert (REPO_ROOT / "zoo_hyperparams").resolve() == HYPERPARAMS_DIR.resolve()
     configs = {algo: yaml.safe_load((HYPERPARAMS_DIR / f"{algo}.yml").read_text()) for algo in ALGO_NAMES}
@@ -460,9 +486,11 @@ def test_enjoy_load_overrides(tmp_path: Path):
     assert others == ["--env", "Pendulum-v1", "--no-render", "-n", "5", "-P"]
     assert overrides == {"mpc": False, "planner": "cem"}
     assert split_load_overrides(["--env", "Pendulum-v1"]) == (["--env", "Pendulum-v1"], {})
-    for bad in ("planner:__import__('os').system('true')", "planner", "planner:cem"):
+    for bad in ("planner:__import__('os').system('true')", "planner", "planner:cem", "x:dict(a=open('f'))", "x:dict(**y)"):
         with pytest.raises(ValueError, match="enjoy -params"):
             split_load_overrides(["-params", bad])
+    _, parsed = split_load_overrides(["-params", "policy_kwargs:dict(net_arch=[64, 64], log_std_init=-1.5)", "n:[1, 2]"])
+    assert parsed == {"policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.5}, "n": [1, 2]}
     sb3_tdmpc.TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs()).save(tmp_path / "model")
     loaded = with_load_overrides(sb3_tdmpc.TDMPC2, overrides).load(tmp_path / "model", device="cpu")
     assert type(loaded) is sb3_tdmpc.TDMPC2
