@@ -152,19 +152,3 @@ def test_new_tasks_get_their_episodic_flag_when_the_model_has_a_termination_head
         adapted.policy.state_dict()["world_model.termination_head.2.weight"],
         episodic.policy.state_dict()["world_model.termination_head.2.weight"],
     )
-
-
-def test_a_model_saved_without_its_tasks_gets_unnamed_ones_and_adapts(trained, tmp_path):
-    tasks = trained.tasks
-    del trained.tasks  # as a model saved before the tasks were stored with it
-    try:
-        trained.save(tmp_path / "legacy.zip")
-    finally:
-        trained.tasks = tasks
-    legacy = TDMPC2.load(tmp_path / "legacy.zip")
-    assert [(task.name, task.obs_dim, task.action_dim) for task in legacy.tasks] == [("task 0", 10, 1), ("task 1", 10, 2)]
-    new = adapted_model(legacy, NEW_TASK)
-    assert [task.name for task in new.tasks] == ["task 0", "task 1", NEW_TASK]
-    assert new.task_gammas == pytest.approx([*trained.task_gammas, 0.99])
-    # loading it with its env reads the tasks again
-    assert TDMPC2.load(tmp_path / "legacy.zip", env=trained.env).tasks == tasks

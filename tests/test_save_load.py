@@ -128,14 +128,3 @@ def test_policy_save_load_keeps_the_planner(trained, tmp_path):
     assert loaded.planner_config.num_samples == 16 and loaded.planner_config.discount == pytest.approx(0.975)
     obs = np.random.default_rng(0).normal(size=(3, 3)).astype(np.float32)
     np.testing.assert_allclose(model.policy.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
-
-
-def test_model_saved_before_the_resumable_burst_loads(trained, tmp_path):
-    model, _ = trained
-    # the attributes of earlier versions: a burst flag, a plain rho
-    del model.seed_updates_completed, model.rho_setting
-    model.seed_updates_done, model.rho = True, 0.6
-    model.save(tmp_path / "old")
-    loaded = TDMPC2.load(tmp_path / "old")
-    assert loaded.seed_updates_completed == loaded.learning_starts and "seed_updates_done" not in loaded.__dict__
-    assert loaded.rho_setting == loaded.rho == 0.6  # the rho it was trained with, not a new default

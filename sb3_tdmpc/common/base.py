@@ -5,7 +5,6 @@ acting by planning with the warm start carried per env, logging, and the save/lo
 its own settings, world model and update.
 """
 
-import inspect
 import io
 import pathlib
 import time
@@ -45,19 +44,6 @@ SETTING_RANGES = {
     "batch_size": ("an integer >= 1 (windows per update)", lambda v: v >= 1 and float(v).is_integer()),
     "grad_clip_norm": ("a number > 0 (the largest gradient norm of an update)", lambda v: v > 0),
 }
-
-
-def base_arguments(arguments: dict[str, Any], **overrides: Any) -> dict[str, Any]:
-    """
-    The arguments of :class:`TDMPCBase`'s constructor, taken by name from a subclass constructor's ``locals()`` (the
-    subclasses take them under the same names, with their own defaults and documentation).
-
-    :param arguments: ``locals()`` at the start of the subclass constructor
-    :param overrides: values passed instead of the subclass's (e.g. settings resolved later in ``_setup_model``)
-    :return: keyword arguments for ``TDMPCBase.__init__``
-    """
-    names = list(inspect.signature(TDMPCBase.__init__).parameters)[1:]
-    return {**{name: arguments[name] for name in names}, **overrides}
 
 
 class UpdateMetrics:
@@ -261,10 +247,6 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         return dict(precision=resolve_precision(self.precision, self.device))
 
     def _setup_model(self) -> None:
-        if "seed_updates_done" in self.__dict__:  # a model saved by an earlier version (no resumable burst, fixed rho)
-            self.seed_updates_completed = self.learning_starts if self.__dict__.pop("seed_updates_done") else 0
-            if "rho" in self.AUTO_SETTINGS:
-                self.rho_setting = self.rho
         self._check_settings()
         self._resolve_settings()
         planner_config = self.planner_config()  # validates the planning settings before anything is built

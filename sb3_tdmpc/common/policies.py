@@ -4,7 +4,6 @@ What the policies of the TD-MPC family share: SB3's observation checks and prepr
 """
 
 import dataclasses
-import inspect
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -167,11 +166,15 @@ class PlanningPolicy(BasePolicy):
         return self.world_model.precision
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
-        """Every constructor argument from its attribute (the planner settings as a dict), to rebuild the policy."""
+        """The constructor arguments both algorithms' policies share (the planner settings as a dict)."""
         data = super()._get_constructor_parameters()
-        data.update(lr_schedule=self._dummy_schedule, planner_config=dataclasses.asdict(self.planner_config))
-        arguments = list(inspect.signature(type(self).__init__).parameters)[1:]
-        data.update({name: getattr(self, name) for name in arguments if name not in data})
+        data.update(
+            lr_schedule=self._dummy_schedule,
+            planner_config=dataclasses.asdict(self.planner_config),
+            precision=self.precision,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+        )
         return data
 
     def set_precision(self, precision: str) -> None:

@@ -107,6 +107,20 @@ class TDMPCPolicy(PlanningPolicy):
             self.world_model.policy_head.parameters(), lr=learning_rate, **optimizer_kwargs
         )
 
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            latent_dim=self.latent_dim,
+            mlp_dim=self.mlp_dim,
+            enc_dim=self.enc_dim,
+            policy_noise_std=self.policy_noise_std,
+            policy_noise_clip=self.policy_noise_clip,
+            planning_horizon=self.planning_horizon,
+            planning_min_std=self.planning_min_std,
+            num_channels=self.num_channels,
+        )
+        return data
+
     def make_encoder(self) -> StateEncoder | PixelEncoder:
         """The official state encoder's hidden layer, ``Linear(obs, enc_dim) -> ELU`` (dicts of vectors flattened)."""
         return StateEncoder(self.observation_space, self.enc_dim, num_enc_layers=2, block=elu_linear)  # type: ignore[arg-type]

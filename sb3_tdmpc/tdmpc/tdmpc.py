@@ -9,7 +9,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_tdmpc.common.base import TDMPCBase, base_arguments
+from sb3_tdmpc.common.base import TDMPCBase
 from sb3_tdmpc.common.env_util import episode_length
 from sb3_tdmpc.common.planner import LinearSchedule, MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
@@ -162,8 +162,31 @@ class TDMPC(TDMPCBase):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        # learning_starts is resolved from its setting in _setup_model
-        super().__init__(**base_arguments(locals(), learning_starts=0))
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=0,  # resolved from the setting in _setup_model
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            horizon=horizon,
+            mpc=mpc,
+            precision=precision,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+        )
         self.learning_starts_setting = learning_starts
         self.target_update_interval = target_update_interval
         self.horizon_schedule = horizon_schedule

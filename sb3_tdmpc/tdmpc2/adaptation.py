@@ -27,17 +27,6 @@ FINETUNE_MODES = ("embedding", "all")
 RENAMED_ARGUMENTS = {"policy": "policy_class", "stats_window_size": "_stats_window_size"}
 
 
-def unnamed_tasks(action_masks: Sequence[Sequence[float]], obs_dim: int) -> list[TaskSpec]:
-    """
-    The tasks of a multitask model saved before the tasks were stored with it (loading it with its env reads them):
-    "task <i>" with the padded observation dimension and the action dimension of its mask.
-
-    :param action_masks: the model's action masks (n_tasks, action_dim)
-    :param obs_dim: its padded observation dimension
-    """
-    return [TaskSpec(f"task {index}", obs_dim, int(sum(mask)), None) for index, mask in enumerate(action_masks)]
-
-
 def constructor_arguments(model: "TDMPC2") -> dict[str, Any]:
     """
     The arguments that build a model with the same settings as ``model`` (what the user asked for: ``"auto"`` settings

@@ -255,6 +255,31 @@ class TDMPC2Policy(PlanningPolicy):
         )
         self._build(lr_schedule, precision)
 
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            model_size=self.model_size,
+            latent_dim=self.latent_dim,
+            mlp_dim=self.mlp_dim,
+            enc_dim=self.enc_dim,
+            num_enc_layers=self.num_enc_layers,
+            num_q=self.num_q,
+            dropout=self.dropout,
+            simnorm_dim=self.simnorm_dim,
+            num_bins=self.num_bins,
+            vmin=self.vmin,
+            vmax=self.vmax,
+            log_std_min=self.log_std_min,
+            log_std_max=self.log_std_max,
+            episodic=self.episodic,
+            enc_lr_scale=self.enc_lr_scale,
+            action_masks=self.action_masks,
+            task_dim=self.task_dim,
+            num_channels=self.num_channels,
+            pi_optimizer_kwargs=self.pi_optimizer_kwargs,
+        )
+        return data
+
     def _build(self, lr_schedule: Schedule, precision: str) -> None:
         encoder = self.make_encoder()
         self.world_model = WorldModel(

@@ -12,7 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_tdmpc.common.base import TDMPCBase, base_arguments
+from sb3_tdmpc.common.base import TDMPCBase
 from sb3_tdmpc.common.distributional import soft_ce, two_hot_inv
 from sb3_tdmpc.common.env_util import (
     can_terminate,
@@ -25,8 +25,8 @@ from sb3_tdmpc.common.env_util import (
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.common.prioritized import importance_weights
-from sb3_tdmpc.envs.multitask import OBSERVATION_KEY, TASK_KEY, TaskSpec, is_multitask_space
-from sb3_tdmpc.tdmpc2.adaptation import adapted_model, unnamed_tasks
+from sb3_tdmpc.envs.multitask import TASK_KEY, TaskSpec, is_multitask_space
+from sb3_tdmpc.tdmpc2.adaptation import adapted_model
 from sb3_tdmpc.tdmpc2.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TDMPC2Policy
 
 
@@ -189,8 +189,31 @@ class TDMPC2(TDMPCBase):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        # learning_starts and gamma are resolved from their settings in _setup_model
-        super().__init__(**base_arguments(locals(), learning_starts=0, gamma=0.99))
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=0,  # resolved from the setting in _setup_model
+            batch_size=batch_size,
+            tau=tau,
+            gamma=0.99,  # resolved from the setting in _setup_model
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            horizon=horizon,
+            mpc=mpc,
+            precision=precision,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+        )
         # What the user asked for ("auto" or a value); the values used are resolved from the env in _setup_model.
         self.learning_starts_setting = learning_starts
         self.gamma_setting = gamma
@@ -352,14 +375,7 @@ class TDMPC2(TDMPCBase):
         )
 
     def _setup_model(self) -> None:
-        if "multitask_setting" not in self.__dict__:  # a model saved before the multitask setting existed
-            self.multitask_setting, self.multitask, self.action_masks, self.task_gammas = False, False, None, None
-        self.__dict__.setdefault("tasks", None)  # saved before the tasks were stored
-        self.__dict__.setdefault("task_episodic", None)
-        self.__dict__.setdefault("trainable", "all")
         super()._setup_model()
-        if self.multitask and self.tasks is None:
-            self.tasks = unnamed_tasks(self.action_masks, int(self.observation_space[OBSERVATION_KEY].shape[0]))  # type: ignore[arg-type,index]
         self.set_trainable(self.trainable)
         if self.compile:
             self.policy.world_model.compile()
