@@ -115,8 +115,10 @@ def test_vec_normalize(tmp_path):
     model = TDMPC2("MlpPolicy", env, **small_kwargs(learning_starts=40))
     model.learn(120)
     # the buffer keeps the original observations; samples are normalised with the current statistics
-    raw = model.replay_buffer.observations[:10, 0]
-    assert np.abs(raw).max() > 1.0 or np.abs(raw).max() <= 8.0
+    raw = model.replay_buffer.observations[: model.replay_buffer.pos]  # 60 steps of each of the 2 envs
+    # Pendulum's raw observations are (cos, sin, velocity): normalised ones would not lie on the unit circle
+    assert raw.shape == (60, 2, 3)
+    np.testing.assert_allclose(raw[..., 0] ** 2 + raw[..., 1] ** 2, 1.0, atol=1e-5)
     np.random.seed(0)
     sample = model.replay_buffer.sample(32, env=env)
     assert float(sample.observations.abs().max()) <= env.clip_obs
@@ -124,4 +126,7 @@ def test_vec_normalize(tmp_path):
     model.save(tmp_path / "model")
     loaded_env = VecNormalize.load(tmp_path / "vecnormalize.pkl", make_vec_env("Pendulum-v1", n_envs=2))
     loaded = TDMPC2.load(tmp_path / "model", env=loaded_env)
+    count = loaded_env.obs_rms.count
     loaded.learn(20, reset_num_timesteps=False)
+    # the statistics go on from the saved ones: the reset observations of the 2 envs, then 10 steps of each
+    assert loaded.num_timesteps == 140 and loaded_env.obs_rms.count == pytest.approx(count + 2 + 20)

@@ -54,11 +54,19 @@ def test_episodic_can_be_forced_off():
     assert "train/termination_loss" not in model.logger.name_to_value
 
 
-@pytest.mark.parametrize("train_freq", [2, (1, "episode"), (3, "step")])
-def test_train_freq(train_freq):
+@pytest.mark.parametrize(
+    "train_freq, expected_updates, expected_steps",
+    [
+        (1, 50 + 209, 260),  # the burst of 50 at step 51, then one per step
+        (2, 50 + 104, 260),  # rollouts end at even steps: the burst at 52, then one per rollout at 54..260
+        ((3, "step"), 50 + 70, 261),  # the burst at 51, then one at 54..261
+        ((1, "episode"), 50 + 1, 400),  # the burst after the first 200-step episode, one update after the second
+    ],
+)
+def test_train_freq(train_freq, expected_updates, expected_steps):
     model = TDMPC2("MlpPolicy", "Pendulum-v1", train_freq=train_freq, **small_kwargs())
     model.learn(260)
-    assert model._n_updates > 50
+    assert model._n_updates == expected_updates and model.num_timesteps == expected_steps
 
 
 def test_multi_env_gradient_steps_all():
