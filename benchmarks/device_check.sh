@@ -12,18 +12,22 @@
 #
 #   bash benchmarks/device_check.sh                          # on a machine with a GPU
 #   bash benchmarks/device_check.sh --device cpu --quick     # dry run of every step on a CPU (tests/test_benchmarks.py)
+#   bash benchmarks/device_check.sh --replication tdmpc      # only step 4, for TD-MPC (or tdmpc2), with 540 s for it
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
 device=cuda
 quick=0
+only_replication=""
 while [[ $# -gt 0 ]]; do
   case "$1" in
     --device) device="$2"; shift 2 ;;
     --quick) quick=1; shift ;;
-    *) echo "unknown argument $1 (use --device cuda|cpu, --quick)"; exit 2 ;;
+    --replication) only_replication="$2"; shift 2 ;;
+    *) echo "unknown argument $1 (use --device cuda|cpu, --quick, --replication tdmpc|tdmpc2)"; exit 2 ;;
   esac
 done
+replication_algo=${only_replication:-tdmpc2}
 out="${OUT:-benchmarks/results/device_check}"
 mkdir -p "$out"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" PYTHONUNBUFFERED=1
@@ -34,7 +38,7 @@ if [[ $quick == 1 ]]; then
   sizes=(1); repeats=1; learn_steps=1; train_steps=300; eval_freq=300; eval_episodes=1
   train_params=(learning_starts:100 "policy_kwargs:dict(model_size=1)" num_samples:32 num_elites:8 num_pi_trajs:4 iterations:2 batch_size:32)
   replication_args=(--tasks reacher-easy --seeds 1 --steps 200 --eval-freq 100 --eval-episodes 1 --jobs 1
-    --algo-args tdmpc2 "-params ${train_params[*]} buffer_size:1000")
+    --algo-args "$replication_algo" "-params ${train_params[*]} buffer_size:1000")
   limits=(120 300 0 240 180)   # tests, speed, compile (skipped), training, replication
 else
   sizes=(1 5); repeats=5; learn_steps=20; train_steps=20000; eval_freq=5000; eval_episodes=3
@@ -42,7 +46,12 @@ else
   replication_args=(--seeds 3 --jobs 9)
   limits=(60 120 120 150 120)  # 570 s in all: within one 10-minute call of the device tool
 fi
+if [[ -n $only_replication ]]; then
+  limits=(0 0 0 0 540)
+fi
 
+tests_status=skipped; train_status=skipped; train_seconds=1
+if [[ ${limits[0]} -gt 0 ]]; then
 echo "== 1. CUDA-marked tests"
 timeout "${limits[0]}" $python -m pytest tests/test_cuda.py -m cuda -q -p no:cacheprovider 2>&1 | tee "$out/tests.log" | tail -5
 tests_status=${PIPESTATUS[0]}
@@ -66,22 +75,26 @@ timeout "${limits[3]}" $python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/cartpo
 train_status=$?
 train_seconds=$(($(date +%s) - start))
 tail -3 "$out/train.log"
+fi
 
-echo "== 4. TD-MPC2 replication on $device (stops at its time limit: ${limits[4]} s)"
-timeout "${limits[4]}" $python benchmarks/replication.py --algo tdmpc2 --baselines "${replication_args[@]}" \
+echo "== 4. $replication_algo replication on $device (stops at its time limit: ${limits[4]} s)"
+timeout "${limits[4]}" $python benchmarks/replication.py --algo "$replication_algo" --baselines "${replication_args[@]}" \
   -f "$out/replication" --train-args "--device $device" --output "$out/replication.json" > "$out/replication.log" 2>&1
 replication_status=$?
 tail -4 "$out/replication.log"
 
 echo "== summary"
-$python - "$out" "$device" "$tests_status" "$train_status" "$train_seconds" "$train_steps" "$replication_status" <<'EOF'
+$python - "$out" "$device" "$tests_status" "$train_status" "$train_seconds" "$train_steps" "$replication_status" \
+  "$replication_algo" <<'EOF'
 import json, sys
 from pathlib import Path
 
 import numpy as np
 
-out, device, tests_status, train_status, seconds, steps, replication_status = sys.argv[1:]
-rows = [("CUDA tests", "passed" if tests_status == "0" else f"exit status {tests_status} (see tests.log)")]
+out, device, tests_status, train_status, seconds, steps, replication_status, replication_algo = sys.argv[1:]
+rows = []
+if tests_status != "skipped":
+    rows.append(("CUDA tests", "passed" if tests_status == "0" else f"exit status {tests_status} (see tests.log)"))
 for name in (f"speed_{device}.json", f"speed_{device}_compile.json"):
     path = Path(out) / name
     if not path.exists():
@@ -95,18 +108,19 @@ for name in (f"speed_{device}.json", f"speed_{device}_compile.json"):
             rows.append((f"size {size} {precision} {tag}", f"plan {cells[0]}, update {cells[1]}, learn {steps_per_s:.1f} env steps/s"))
 evaluations = sorted(Path(out, "logs").glob("tdmpc2/*/evaluations.npz"))
 data = np.load(evaluations[-1]) if evaluations else None
-if train_status == "0":
-    status, done = "finished", int(steps)
-else:  # killed by its time limit: the last evaluation tells how far it got
-    status = f"stopped by its time limit (exit {train_status}, see train.log)"
-    done = int(data["timesteps"][-1]) if data is not None and len(data["timesteps"]) else 0
-status += f"; {done} of {steps} env steps in {seconds} s wall ({done / int(seconds):.1f} env steps/s incl. evaluations)"
-rows.append(("training", status))
-curve = ", ".join(f"step {int(t)}: {r.mean():.0f}" for t, r in zip(data["timesteps"], data["results"])) if data is not None else ""
-rows.append(("training eval return", curve or "no evaluation finished"))
+if train_status != "skipped":
+    if train_status == "0":
+        status, done = "finished", int(steps)
+    else:  # killed by its time limit: the last evaluation tells how far it got
+        status = f"stopped by its time limit (exit {train_status}, see train.log)"
+        done = int(data["timesteps"][-1]) if data is not None and len(data["timesteps"]) else 0
+    status += f"; {done} of {steps} env steps in {seconds} s wall ({done / int(seconds):.1f} env steps/s incl. evaluations)"
+    rows.append(("training", status))
+    curve = ", ".join(f"step {int(t)}: {r.mean():.0f}" for t, r in zip(data["timesteps"], data["results"])) if data is not None else ""
+    rows.append(("training eval return", curve or "no evaluation finished"))
 replication = "finished" if replication_status == "0" else f"stopped by its time limit (exit {replication_status})"
 rows.append(("replication", replication + ", see replication.log"))
-for path in sorted(Path(out, "replication").glob("tdmpc2/*/evaluations.npz")):
+for path in sorted(Path(out, "replication").glob(f"{replication_algo}/*/evaluations.npz")):
     with np.load(path) as log:
         last = f"step {int(log['timesteps'][-1])}: {log['results'][-1].mean():.0f}" if len(log["timesteps"]) else "none"
     rows.append((f"replication {path.parent.name}", f"last evaluation {last}"))
