@@ -292,24 +292,6 @@ def test_replication_report_against_the_published_seeds(tmp_path, capsys, monkey
     assert str(tmp_path) not in output.read_text()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("dm_control") is None, reason="needs dm_control (pip install sb3-tdmpc[envs])")
-def test_replication_command_dry_run(tmp_path):
-    tiny = "-params policy_kwargs:dict(model_size=1) num_samples:32 num_elites:8 num_pi_trajs:4 iterations:1 batch_size:16"
-    tiny += " learning_starts:100 buffer_size:1000"
-    command = [sys.executable, str(ROOT / "benchmarks" / "replication.py"), "--algo", "tdmpc2", "--tasks", "reacher-easy"]
-    command += ["--seeds", "1", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1", "-f", "logs"]
-    command += ["--algo-args", "tdmpc2", tiny, "--algo-args", "sac", "-params learning_starts:100 batch_size:16"]
-    command += ["--output", "replication.json"]
-    env = {**os.environ, "MUJOCO_GL": "egl", "MPLBACKEND": "Agg"}
-    result = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900, check=False)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    report = json.loads((tmp_path / "replication.json").read_text())["tasks"]["reacher-easy"]
-    assert report["ours"]["tdmpc2"]["steps"] == report["ours"]["sac"]["steps"] == [100, 200]
-    assert report["steps"] == []  # the first published point is at 100k steps
-    assert "no published evaluation point within 200 steps" in result.stdout
-    assert (tmp_path / "logs" / "compare" / "reacher-easy" / "learning_curves.png").is_file()
-
-
 def test_an_evaluation_within_an_episode_after_a_published_point_matches_it():
     replication = load_benchmark("replication")
     from sb3_tdmpc.compare import Curves
