@@ -1,5 +1,7 @@
 """End-to-end runs of TDMPC2 on real environments, as in SB3's tests/test_run.py."""
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,7 +10,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import get_linear_fn
 
-from sb3_tdmpc import TDMPC2
+from sb3_tdmpc import TDMPC, TDMPC2
 from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
 from sb3_tdmpc.common.encoders import random_shift
 from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs
@@ -289,3 +291,27 @@ def test_auto_gamma_and_rho_follow_the_official_mujoco_settings(env_id, gamma, r
     assert model.policy.planner_config.discount == pytest.approx(gamma)
     explicit = TDMPC2("MlpPolicy", env_id, gamma=0.9, rho=0.6, **small_kwargs())
     assert explicit.gamma == 0.9 and explicit.rho == 0.6
+
+
+def resident_mb() -> float:
+    """This process's resident memory (Linux ``/proc/self/statm``)."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="reads the resident memory from /proc")
+@pytest.mark.parametrize("algo, updates", [("tdmpc", 300), ("tdmpc2", 200)])
+def test_memory_stays_flat_through_a_long_train_call(algo, updates):
+    # The per-update metrics are summed in place: keeping each update's metric tensors alive until the end of the
+    # call pinned the activation memory freed between updates (the default models at batch 64: about 0.5 MB (TD-MPC)
+    # and 0.2 MB (TD-MPC2) more per update, which a burst of thousands of updates turns into gigabytes).
+    model_class = TDMPC if algo == "tdmpc" else TDMPC2
+    model = model_class("MlpPolicy", "Pendulum-v1", learning_starts=300, batch_size=64, seed=0)
+    model.learn(300)  # the seed phase: random steps, no updates yet
+    model.seed_updates_completed = model.learning_starts  # time plain updates, not the burst
+    model.train(gradient_steps=50, batch_size=64)
+    before = resident_mb()
+    model.train(gradient_steps=updates, batch_size=64)
+    assert model._n_updates == 50 + updates
+    grown = resident_mb() - before
+    assert grown < 25, f"resident memory grew by {grown:.0f} MB over {updates} updates"
