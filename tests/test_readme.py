@@ -174,6 +174,11 @@ def zoo_env(tokens: list[str]) -> str | None:
     if tokens[0] != "python":
         return None
     module = module_of(tokens)
+    if module == "benchmarks/replication.py" and "--plot-only" in tokens:
+        # reads the runs of several tasks: the README's train commands into its log folder (see below)
+        return "replication"
+    if module == "sb3_tdmpc.train" and tokens[tokens.index("-f") + 1 if "-f" in tokens else 0] == "logs/replication":
+        return "replication"
     if module in ("sb3_tdmpc.train", "sb3_tdmpc.enjoy") or (module == "sb3_tdmpc.compare" and "--plot-only" in tokens):
         return tokens[tokens.index("--env") + 1].replace("/", "-")
     if module == "benchmarks/planner_vs_prior.py":
