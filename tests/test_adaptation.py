@@ -1,5 +1,6 @@
 """Adapting a trained multitask TDMPC2 to a task it has not seen (adapt_to_task)."""
 
+import inspect
 import numpy as np
 import pytest
 import torch as th
@@ -7,7 +8,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.envs import make_multitask_vec_env
-from sb3_tdmpc.tdmpc2.adaptation import EMBEDDING_KEY, adapted_model, constructor_arguments
+from sb3_tdmpc.tdmpc2.adaptation import EMBEDDING_KEY, adapted_model
 from tests.conftest import small_kwargs
 
 TASKS = ["Pendulum-v1", "Reacher-v5"]  # observations 3 and 10, actions 1 and 2
@@ -113,8 +114,10 @@ def test_finetune_all_trains_the_networks_but_not_the_trained_rows(trained):
     assert th.equal(after[EMBEDDING_KEY][:2], before[EMBEDDING_KEY])  # no window of the trained tasks in the buffer
 
 
-def test_constructor_arguments_rebuild_the_same_settings(trained):
-    arguments = constructor_arguments(trained)
+def test_constructor_settings_rebuild_the_same_settings(trained):
+    arguments = trained.constructor_settings()
+    # every constructor argument but env (a test may read the signature; the package does not)
+    assert set(arguments) == set(inspect.signature(TDMPC2.__init__).parameters) - {"self", "env", "_init_setup_model"}
     assert arguments["gamma"] == "auto" and arguments["learning_starts"] == 30 and arguments["policy"] is trained.policy_class
     rebuilt = TDMPC2(env=trained.env, **arguments)
     for name in ("gamma", "task_gammas", "horizon", "num_samples", "batch_size", "episodic", "rho", "precision", "tasks"):

@@ -4,12 +4,10 @@ with one more task-embedding row per new task, every other weight (and the runni
 on the new tasks, by default the new embedding rows only.
 """
 
-import copy
-import inspect
 import re
 import warnings
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch as th
 from stable_baselines3.common.vec_env import VecEnv
@@ -23,24 +21,6 @@ if TYPE_CHECKING:
 EMBEDDING_KEY = "world_model.task_embedding.weight"
 MASKS_KEY = "world_model.action_masks"
 FINETUNE_MODES = ("embedding", "all")
-# Constructor arguments kept on the model under another name.
-RENAMED_ARGUMENTS = {"policy": "policy_class", "stats_window_size": "_stats_window_size"}
-
-
-def constructor_arguments(model: "TDMPC2") -> dict[str, Any]:
-    """
-    The arguments that build a model with the same settings as ``model`` (what the user asked for: ``"auto"`` settings
-    stay ``"auto"``), all but ``env``.
-
-    :param model: a TDMPC2
-    """
-    arguments = {}
-    for name in inspect.signature(type(model).__init__).parameters:
-        if name in ("self", "env", "_init_setup_model"):
-            continue
-        attribute = f"{name}_setting" if name in model.AUTO_SETTINGS else RENAMED_ARGUMENTS.get(name, name)
-        arguments[name] = copy.deepcopy(getattr(model, attribute))
-    return arguments
 
 
 def check_adaptation_env(env: VecEnv, tasks: Sequence[TaskSpec]) -> None:
@@ -134,7 +114,7 @@ def adapted_model(
         raise ValueError(f"adapt_to_task takes env ids or a multitask VecEnv, got {type(env).__name__}.")
     check_adaptation_env(env, tasks)
 
-    arguments = constructor_arguments(model)
+    arguments = model.constructor_settings()
     # The trained model's resolved settings that shape its networks and losses hold for the new tasks as well; the
     # discount and the seed phase are resolved for the new tasks.
     arguments.update(episodic=new_task_episodic(model, env.tasks), rho=model.rho, iterations=model.iterations)

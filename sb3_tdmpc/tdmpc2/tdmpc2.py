@@ -1,5 +1,6 @@
 """TD-MPC2 (and its TD-M(PC)^2 policy constraint) as a Stable-Baselines3 off-policy algorithm."""
 
+import copy
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -379,6 +380,59 @@ class TDMPC2(TDMPCBase):
         self.set_trainable(self.trainable)
         if self.compile:
             self.policy.world_model.compile()
+
+    def constructor_settings(self) -> dict[str, Any]:
+        """
+        The arguments that build a model with this model's settings, all but ``env``: what the user asked for (the
+        ``"auto"`` settings stay ``"auto"``), deep copies.
+        """
+        settings = dict(
+            policy=self.policy_class,
+            learning_rate=self.learning_rate,
+            buffer_size=self.buffer_size,
+            learning_starts=self.learning_starts_setting,
+            batch_size=self.batch_size,
+            tau=self.tau,
+            gamma=self.gamma_setting,
+            train_freq=self.train_freq,
+            gradient_steps=self.gradient_steps,
+            horizon=self.horizon,
+            rho=self.rho_setting,
+            consistency_coef=self.consistency_coef,
+            reward_coef=self.reward_coef,
+            value_coef=self.value_coef,
+            termination_coef=self.termination_coef,
+            entropy_coef=self.entropy_coef,
+            enc_lr_scale=self.enc_lr_scale,
+            grad_clip_norm=self.grad_clip_norm,
+            episodic=self.episodic_setting,
+            multitask=self.multitask_setting,
+            iterations=self.iterations_setting,
+            num_samples=self.num_samples,
+            num_elites=self.num_elites,
+            num_pi_trajs=self.num_pi_trajs,
+            temperature=self.temperature,
+            min_std=self.min_std,
+            max_std=self.max_std,
+            planner=self.planner,
+            mpc=self.mpc,
+            policy_constraint=self.policy_constraint,
+            prior_coef=self.prior_coef,
+            constraint_q_scale_threshold=self.constraint_q_scale_threshold,
+            precision=self.precision,
+            compile=self.compile,
+            action_noise=self.action_noise,
+            replay_buffer_class=self.replay_buffer_class,
+            replay_buffer_kwargs=self.replay_buffer_kwargs,
+            optimize_memory_usage=self.optimize_memory_usage,
+            policy_kwargs=self.policy_kwargs,
+            stats_window_size=self._stats_window_size,
+            tensorboard_log=self.tensorboard_log,
+            verbose=self.verbose,
+            seed=self.seed,
+            device=self.device,
+        )
+        return copy.deepcopy(settings)
 
     def set_trainable(self, trainable: str) -> None:
         """
