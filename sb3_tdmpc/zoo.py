@@ -152,7 +152,8 @@ class TDMPCExperimentManager(ExperimentManager):
       more), the replay buffer beside the model is loaded (``replay_buffer.pkl``, or a checkpoint's
       ``rl_model_replay_buffer_N_steps.pkl``), the evaluations stay on the run's schedule and the new run's
       ``evaluations.npz`` starts with those of the earlier run up to the model's step;
-    - ``--save-freq`` checkpoints hold the replay buffer too when ``--save-replay-buffer`` is given.
+    - ``--save-freq`` checkpoints hold the replay buffer too when ``--save-replay-buffer`` is given, and the VecNormalize
+      statistics where the env is normalised.
 
     Same arguments as ``ExperimentManager``.
     """
@@ -203,7 +204,12 @@ class TDMPCExperimentManager(ExperimentManager):
         if self.save_freq > 0:
             self.save_freq = max(self.save_freq // self.n_envs, 1)
             checkpoint = CheckpointCallback(
-                self.save_freq, self.save_path, "rl_model", save_replay_buffer=self.save_replay_buffer, verbose=1
+                self.save_freq,
+                self.save_path,
+                "rl_model",
+                save_replay_buffer=self.save_replay_buffer,
+                save_vecnormalize=True,  # where the env is normalised
+                verbose=1,
             )
             self.callbacks.append(checkpoint)
         if self.eval_freq > 0 and not self.optimize_hyperparameters:
