@@ -4,7 +4,7 @@
 Every zoo flag works as in ``python -m rl_zoo3.train``; the differences are the defaults ``--algo tdmpc2`` and
 ``-conf sb3_tdmpc/zoo_hyperparams/<algo>.yml`` (when the package ships one for the algorithm; pass ``-conf``
 to use another file) with the evaluation settings of its entry, the experiment manager
-(:class:`~sb3_tdmpc.zoo.TDMPCExperimentManager`: task groups, evaluation after the updates, ``-i`` continuing a run
+(:class:`~sb3_tdmpc.zoo.TDMPCExperimentManager`: task groups, evaluation after an episode's updates, ``-i`` continuing a run
 with its step count, replay buffer and evaluations), and a summary at the end: the training time, the last
 evaluation, the run's folder and the commands that watch and plot it. Runs are written where the zoo writes them:
 ``<log-folder>/<algo>/<env>_<run id>/``.

@@ -144,7 +144,8 @@ class TDMPCExperimentManager(ExperimentManager):
 
     - ``mt/`` task groups are built as one multitask VecEnv (:func:`make_multitask_vec_env`) and evaluated per task
       (:class:`~sb3_tdmpc.common.callbacks.MultitaskEvalCallback`); on other envs the evaluation is
-      :class:`~sb3_tdmpc.common.callbacks.EvalAfterUpdatesCallback` (after the updates of the step it is due at);
+      :class:`~sb3_tdmpc.common.callbacks.EvalAfterUpdatesCallback` (where the model updates after episodes, after the
+      updates of the episode under way at the evaluation step);
     - a yml's ``replay_buffer_class`` may name this package's buffers (``HerSequenceReplayBuffer``...);
     - a yml entry's ``eval_freq`` / ``eval_episodes`` are the command's evaluation defaults (taken out of the
       algorithm's arguments, see :func:`zoo_argv`), and the eval env gets the entry's ``env_kwargs``;

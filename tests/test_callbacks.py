@@ -66,17 +66,20 @@ def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class):
     with np.load(tmp_path / "evaluations.npz") as log:
         np.testing.assert_array_equal(log["timesteps"], [200, 400, 600])  # recorded at the steps they were due
     assert recorder.steps == [200, 400, 600]
-    # SB3's EvalCallback evaluates inside the rollout, before the updates of the episode it closes
-    assert recorder.updates == ([0, 200, 400] if callback_class is EvalAfterUpdatesCallback else [0, 0, 200])
+    # after the updates of the episode under way at the evaluation step: the one ending at 400 (the burst) for 200,
+    # the one ending at 600 for 400 and 600 (at the end of training); SB3's EvalCallback evaluates inside the rollout,
+    # before the updates of the episode it closes
+    assert recorder.updates == ([200, 400, 400] if callback_class is EvalAfterUpdatesCallback else [0, 0, 200])
 
 
-def test_evaluation_after_updates_can_stop_training(tmp_path):
-    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+@pytest.mark.parametrize("train_freq, stopped_at", [(1, 60), ((1, "episode"), 201)])
+def test_evaluation_after_updates_can_stop_training(train_freq, stopped_at):
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(train_freq=train_freq))
     recorder = UpdatesAtEvaluation(stop_after=1)
-    model.learn(
-        1000, callback=EvalAfterUpdatesCallback(model.get_env(), eval_freq=60, n_eval_episodes=1, callback_after_eval=recorder)
-    )
-    assert recorder.steps == [60] and model.num_timesteps == 61  # stopped at the env step after the evaluation
+    evaluation = EvalAfterUpdatesCallback(model.get_env(), eval_freq=60, n_eval_episodes=1, callback_after_eval=recorder)
+    model.learn(1000, callback=evaluation)
+    # per step: at its step, as SB3's; after episodes: after the first episode's updates, then at the next env step
+    assert recorder.steps == [60] and model.num_timesteps == stopped_at
 
 
 def test_stop_training_callback():

@@ -1,6 +1,7 @@
 """
-Evaluation callbacks of the zoo commands: evaluated after the updates of the step at which an evaluation is due (the
-TD-MPC papers' protocol), and per task on a multitask env (:func:`~sb3_tdmpc.envs.make_multitask_vec_env`).
+Evaluation callbacks of the zoo commands: after the updates of the episode under way at the evaluation step where the
+model updates after episodes (the official TD-MPC protocol), and per task on a multitask env
+(:func:`~sb3_tdmpc.envs.make_multitask_vec_env`).
 """
 
 import warnings
@@ -9,6 +10,7 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from sb3_tdmpc.envs import paper_task_name
 
@@ -20,29 +22,26 @@ def short_task_name(task: str) -> str:
 
 class EvalAfterUpdatesCallback(EvalCallback):
     """
-    SB3's ``EvalCallback`` that evaluates after the model's updates of the step at which an evaluation is due: at the
-    start of the next rollout (SB3 calls the updates between two rollouts), or at the end of training. The official
-    TD-MPC and TD-MPC2 code evaluate this way; SB3's ``EvalCallback`` evaluates inside the rollout, before its updates.
-    With one update per env step the two differ by one update; with updates after each episode
-    (``train_freq=(1, "episode")``, as the official TD-MPC schedule) or a burst of updates at the end of the seed phase,
-    SB3's would evaluate a model that has not yet learnt from the episodes collected so far.
+    SB3's ``EvalCallback``, with the official TD-MPC protocol where the model updates after each episode
+    (``train_freq=(n, "episode")``): an evaluation due at step ``S`` (a multiple of ``eval_freq``) then runs after the
+    updates of the episode under way at ``S``, i.e. at the start of the first rollout after an update past ``S`` (or at
+    the end of training). The official TD-MPC loop evaluates this way, after the training episode that begins at the
+    evaluation step; SB3's ``EvalCallback`` would evaluate before that episode's updates, so at the end of the seed
+    phase (SB3 trains once ``num_timesteps > learning_starts``) a model that has not been updated at all. Where the
+    model updates every ``n`` steps, the evaluation runs at its step, as SB3's.
 
-    An evaluation is recorded (``evaluations.npz``, the log, the printout) at the step at which it was due, a multiple
-    of ``eval_freq`` as with ``EvalCallback``, as the official code labels its evaluations. When the updates come late,
-    the evaluation sees them: with ``learning_starts`` a multiple of the episode length and updates after each episode,
-    the burst of seed-phase updates follows the first planned episode (SB3 trains once ``num_timesteps >
-    learning_starts``), and the evaluation due at ``learning_starts`` runs after it, as in the official TD-MPC code.
-    When an evaluation asks to stop training (``callback_after_eval``, ``callback_on_new_best``), training stops at
-    the next env step. Same arguments as ``EvalCallback``.
+    Either way an evaluation is recorded (``evaluations.npz``, the log, the printout) at the step at which it was due,
+    as the official code labels its evaluations, and a model that goes on learning (``learn(reset_num_timesteps=False)``)
+    keeps its schedule. When a late evaluation asks to stop training (``callback_after_eval``, ``callback_on_new_best``),
+    training stops at the next env step. Same arguments as ``EvalCallback``.
     """
 
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
-        # (vec env steps of the model, num_timesteps) of the step the evaluation is due at
-        self._due_at: tuple[int, int] | None = None
+        # (vec env steps of the model, num_timesteps, model updates) of each evaluation due but not run yet
+        self._pending: list[tuple[int, int, int]] = []
         self._continue_training = True
-        # the model's vec env steps before this callback's first call: evaluations keep the model's schedule when a
-        # trained model goes on learning (learn(reset_num_timesteps=False))
+        # the model's vec env steps before this callback's first call
         self._calls_offset = 0
 
     def continue_record(self, path: str | Path) -> None:
@@ -74,28 +73,46 @@ class EvalAfterUpdatesCallback(EvalCallback):
         records = [self.evaluations_timesteps, self.evaluations_results, self.evaluations_length]
         return records + ([self.evaluations_successes] if self.evaluations_successes else [])
 
+    def _updates_after_episodes(self) -> bool:
+        """:return: whether the model updates after episodes (an off-policy ``train_freq`` in episodes)"""
+        train_freq = getattr(self.model, "train_freq", None)
+        return isinstance(train_freq, TrainFreq) and train_freq.unit == TrainFrequencyUnit.EPISODE
+
     def _on_step(self) -> bool:
+        continue_training, self._continue_training = self._continue_training, True
         model_calls = self.n_calls + self._calls_offset
         if self.eval_freq > 0 and model_calls % self.eval_freq == 0:
-            self._due_at = (model_calls, self.num_timesteps)
-        continue_training, self._continue_training = self._continue_training, True
+            if not self._updates_after_episodes():
+                return self._evaluate_as_due((model_calls, self.num_timesteps)) and continue_training
+            self._pending.append((model_calls, self.num_timesteps, self.model._n_updates))
         return continue_training
 
     def _on_rollout_start(self) -> None:
-        self._evaluate_if_due()
+        # the evaluations whose episode has been updated on: the model trained after their step
+        while self._pending and self.num_timesteps > self._pending[0][1] and self.model._n_updates > self._pending[0][2]:
+            model_calls, num_timesteps, _ = self._pending.pop(0)
+            if not self._evaluate_as_due((model_calls, num_timesteps)):
+                self._continue_training = False
+                self._pending.clear()  # training stops: no evaluation after the one that stopped it
 
     def _on_training_end(self) -> None:
-        self._evaluate_if_due()
+        while self._pending:
+            model_calls, num_timesteps, _ = self._pending.pop(0)
+            self._evaluate_as_due((model_calls, num_timesteps))
 
-    def _evaluate_if_due(self) -> None:
-        if self._due_at is None:
-            return
+    def _evaluate_as_due(self, due_at: tuple[int, int]) -> bool:
+        """
+        Run an evaluation, recorded at the step it was due at.
+
+        :param due_at: the model's vec env steps and ``num_timesteps`` at that step
+        :return: whether training should continue
+        """
         current = (self.n_calls, self.num_timesteps)
-        self.n_calls, self.num_timesteps = self._due_at
+        self.n_calls, self.num_timesteps = due_at
         try:
-            self._continue_training = self._evaluate()
+            return self._evaluate()
         finally:
-            (self.n_calls, self.num_timesteps), self._due_at = current, None
+            self.n_calls, self.num_timesteps = current
 
     def _evaluate(self) -> bool:
         """

@@ -12,7 +12,7 @@
 # then one update per agent step collected, done after each episode (train_freq [1, episode], gradient_steps -1);
 # 500k environment steps (3M on humanoid, 5M on dog); evaluation of 10 episodes every 20k environment steps
 # (eval_freq in agent steps: 20000 / action_repeat; the train command uses eval_freq and eval_episodes unless
-# --eval-freq / --eval-episodes are given), after the updates of the episode that reaches it.
+# --eval-freq / --eval-episodes are given), after the updates of the episode under way at the evaluation step.
 # The tdmpc2.yml and sac.yml entries of the same ids use action repeat 2 (the TD-MPC2 paper's protocol); to compare
 # SAC at the official TD-MPC repeat, give it the same env_kwargs, e.g. --env-kwargs action_repeat:4.
 # There is no 'default' entry on purpose: an env without an entry is an error, not a silent guess.
