@@ -26,7 +26,6 @@ from stable_baselines3.common.env_util import make_vec_env
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.callbacks import short_task_name
 from sb3_tdmpc.envs import make_multitask_vec_env
-from sb3_tdmpc.tdmpc2.adaptation import constructor_arguments
 
 RESULTS_DIR = Path(__file__).parent / "results"
 MODES = ("embedding", "all", "scratch")
@@ -51,7 +50,7 @@ def run_mode(args: argparse.Namespace, mode: str, seed: int) -> tuple[dict[int, 
     evaluation = dict(n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(log_path), verbose=0)
     learning_starts = args.learning_starts if args.learning_starts is not None else trained.learning_starts_setting
     if mode == "scratch":
-        arguments = constructor_arguments(trained)
+        arguments = trained.constructor_settings()
         arguments.update(policy="MlpPolicy", multitask="auto", episodic="auto", replay_buffer_class=None)
         arguments.update(learning_starts=learning_starts, seed=seed)
         model = TDMPC2(env=make_vec_env(args.env, seed=seed), **arguments)
