@@ -182,9 +182,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel")
+    parser.add_argument(
+        "--jobs", type=int, default=2, help="runs trained in parallel on this machine (not with --ray-address)"
+    )
     parser.add_argument("-f", "--log-folder", default="logs/benchmarks")
     compare.add_algo_args_argument(parser)
+    compare.add_ray_arguments(parser)
     parser.add_argument("--precisions", nargs="+", choices=list(PRECISIONS), help="train tdmpc2 once per precision")
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/learning_<env>.json)")
@@ -196,6 +199,9 @@ def main() -> None:
         help="earlier results JSON files of the same benchmark (other seeds): their runs join this one's in the table",
     )
     args = parser.parse_args()
+    compare.check_ray_settings(parser, args)
+    if args.ray_address is not None and args.plot_only:
+        parser.error("--ray-address trains the runs; --plot-only trains nothing")
     if args.seeds < 1 or args.first_seed < 0:
         parser.error(f"--seeds {args.seeds} --first-seed {args.first_seed}: need at least 1 seed, from seed 0 or later.")
     earlier = [load_results(path) for path in args.merge]
@@ -216,21 +222,22 @@ def main() -> None:
     env_name = EnvironmentName(args.env)
     start = time.time()
     # The groups (one per precision) train side by side, sharing the --jobs parallel runs (each in its own folder, so
-    # the zoo's run ids cannot race).
+    # the zoo's run ids cannot race); on a Ray cluster one after another, each group's runs spread over the cluster.
     jobs_per_group = max(1, args.jobs // len(groups))
+    parallel = compare.ray_argv(args) or ["--jobs", str(jobs_per_group)]
 
     def group_args(log_folder: str, algos: list[str], algo_args: dict[str, str]) -> argparse.Namespace:
         compare_argv = ["--algos", *algos, "--env", args.env, "--seeds", str(args.seeds), "-n", str(args.steps)]
         compare_argv += ["--first-seed", str(args.first_seed)]
         compare_argv += ["--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes)]
-        compare_argv += ["--jobs", str(jobs_per_group), "-f", log_folder, "--verbose", "0"]
+        compare_argv += [*parallel, "-f", log_folder, "--verbose", "0"]
         for algo, extra in algo_args.items():
             compare_argv += ["--algo-args", algo, extra]
         return compare.parse_args(compare_argv)
 
     group_namespaces = [group_args(log_folder, algos, algo_args) for _, algos, log_folder, algo_args in groups]
     find_runs = compare.latest_runs if args.plot_only else compare.train_all
-    with ThreadPoolExecutor(max_workers=len(groups)) as pool:
+    with ThreadPoolExecutor(max_workers=1 if args.ray_address is not None else len(groups)) as pool:
         group_runs = list(pool.map(lambda namespace: find_runs(namespace, env_name), group_namespaces))
     runs: dict[str, list[Path]] = {}
     for (label, *_), paths_per_algo in zip(groups, group_runs, strict=True):
@@ -260,7 +267,8 @@ def main() -> None:
     for algo, times in run_times.items():
         print(f"{algo}: {np.mean(times) / 60:.1f} min of training per run (monitor.csv)")
     if not args.plot_only:
-        print(f"total wall time {wall_time_s / 60:.1f} min ({args.jobs} parallel runs)")
+        parallel_runs = "on a Ray cluster" if args.ray_address is not None else f"{args.jobs} parallel runs"
+        print(f"total wall time {wall_time_s / 60:.1f} min ({parallel_runs})")
     print(f"curves {png_path}, table {table_path}" + (" (this invocation's runs only)" if args.merge else ""))
 
     output = args.output or RESULTS_DIR / f"learning_{env_name}.json"

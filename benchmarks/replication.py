@@ -69,13 +69,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--eval-freq", type=int, help="agent steps between evaluations (default: the algo's yml entry)")
     parser.add_argument("--eval-episodes", type=int, help="episodes per evaluation (default: the algo's yml entry)")
-    parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel")
+    parser.add_argument(
+        "--jobs", type=int, default=2, help="runs trained in parallel on this machine (not with --ray-address)"
+    )
     parser.add_argument("-f", "--log-folder", default="logs/replication")
     parser.add_argument("--train-args", default="", help='extra train flags of every run, e.g. "--device cuda"')
     compare.add_algo_args_argument(parser)
+    compare.add_ray_arguments(parser)
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/replication_<algo>.json)")
     args = parser.parse_args(argv)
+    compare.check_ray_settings(parser, args)
+    if args.ray_address is not None and args.plot_only:
+        parser.error("--ray-address trains the runs; --plot-only trains nothing")
     args.tasks = args.tasks or DEFAULT_TASKS[args.algo]
     args.steps = args.steps or DEFAULT_STEPS[args.algo]
     return args
@@ -107,7 +113,8 @@ def compare_argv(args: argparse.Namespace, task: str) -> list[str]:
     repeat = protocol["action_repeat"]
     agent_steps = args.steps // repeat if args.algo == "tdmpc" else args.steps
     argv = ["--algos", args.algo, *args.baselines, "--env", dmc_id(task), "--seeds", str(args.seeds)]
-    argv += ["--first-seed", str(args.first_seed), "-n", str(agent_steps), "-f", args.log_folder, "--jobs", str(args.jobs)]
+    argv += ["--first-seed", str(args.first_seed), "-n", str(agent_steps), "-f", args.log_folder]
+    argv += compare.ray_argv(args) or ["--jobs", str(args.jobs)]
     argv += ["--eval-freq", str(args.eval_freq or protocol["eval_freq"])]
     argv += ["--eval-episodes", str(args.eval_episodes or protocol["eval_episodes"]), "--verbose", "0"]
     argv += ["--paper-algos", PAPER_CURVES[args.algo], *args.baselines]

@@ -25,6 +25,7 @@ Example::
 """
 
 import argparse
+import importlib.util
 import os
 import pickle
 import shlex
@@ -39,7 +40,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytablewriter
-import yaml
 from huggingface_sb3 import EnvironmentName
 from matplotlib.figure import Figure
 from rl_zoo3.utils import get_latest_run_id
@@ -48,6 +48,7 @@ from scipy import stats
 from sb3_tdmpc.common.callbacks import short_task_name
 from sb3_tdmpc.envs import paper_task_name
 from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT, tdmpc_action_repeat
+from sb3_tdmpc.run_folders import saved_yaml
 
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
 PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
@@ -182,7 +183,71 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="Published curves to draw (default: tdmpc2, sac and every compared algorithm that has published curves)",
     )
     parser.add_argument("-o", "--output", type=Path, help="Output folder (default: <log-folder>/compare/<env>_<id>)")
-    return parser.parse_args(argv)
+    add_ray_arguments(parser)
+    args = parser.parse_args(argv)
+    check_ray_arguments(parser, args)
+    return args
+
+
+def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the flags that train the runs on a Ray cluster (see :mod:`sb3_tdmpc.distributed`)."""
+    ray = parser.add_argument_group("Ray cluster (pip install sb3-tdmpc[distributed])")
+    ray.add_argument(
+        "--ray-address",
+        nargs="?",
+        const="auto",
+        help="Train each run as a Ray task on this cluster: host:port, ray://host:10001, local (Ray on this machine) or, "
+        "without a value, auto (the cluster $RAY_ADDRESS names, else the one started on this machine); runs the log "
+        "folder holds finished are skipped",
+    )
+    ray.add_argument("--cpus-per-run", type=float, help="CPUs of each run (default 1; also its --num-threads)")
+    ray.add_argument("--gpus-per-run", type=float, help="GPUs of each run (default 0; 0.5: two runs share a GPU)")
+    ray.add_argument("--max-retries", type=int, help="Restarts of a run whose node died (default 3; -1: without limit)")
+    ray.add_argument(
+        "--ray-local-runs",
+        action="store_true",
+        help="Train each run in a temporary folder of its node and copy its results back, even where the nodes see the "
+        "log folder (no resuming from checkpoints)",
+    )
+
+
+def ray_argv(args: argparse.Namespace) -> list[str]:
+    """:return: the Ray flags of ``args`` (:func:`add_ray_arguments`) as compare arguments, for commands that run it"""
+    if args.ray_address is None:
+        return []
+    argv = ["--ray-address", args.ray_address, *["--ray-local-runs"] * args.ray_local_runs]
+    settings = {"--cpus-per-run": args.cpus_per_run, "--gpus-per-run": args.gpus_per_run, "--max-retries": args.max_retries}
+    return argv + [part for flag, value in settings.items() if value is not None for part in (flag, str(value))]
+
+
+def check_ray_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse Ray settings without ``--ray-address``, beside ``--jobs`` or ``--plot-only``, or out of range, and fill in
+    their defaults."""
+    check_ray_settings(parser, args)
+    if args.ray_address is None:
+        return
+    if args.plot_only:
+        parser.error("--ray-address trains the runs; --plot-only trains nothing")
+    if args.jobs != 1:
+        parser.error("--jobs is for this machine; on a Ray cluster, --cpus-per-run and --gpus-per-run set how many runs train")
+
+
+def check_ray_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse the flags of :func:`add_ray_arguments` without ``--ray-address`` or out of range, and fill in their
+    defaults (also for the benchmarks that run compare)."""
+    settings = {"--cpus-per-run": args.cpus_per_run, "--gpus-per-run": args.gpus_per_run, "--max-retries": args.max_retries}
+    given = [flag for flag, value in settings.items() if value is not None] + ["--ray-local-runs"] * args.ray_local_runs
+    if args.ray_address is None:
+        if given:
+            parser.error(f"{', '.join(given)} set how runs use a Ray cluster: give --ray-address too")
+        return
+    if importlib.util.find_spec("ray") is None:
+        parser.error('--ray-address needs Ray: pip install "sb3-tdmpc[distributed]"')
+    args.cpus_per_run = 1.0 if args.cpus_per_run is None else args.cpus_per_run
+    args.gpus_per_run = 0.0 if args.gpus_per_run is None else args.gpus_per_run
+    args.max_retries = 3 if args.max_retries is None else args.max_retries
+    if not args.cpus_per_run > 0 or not args.gpus_per_run >= 0 or args.max_retries < -1:
+        parser.error("--cpus-per-run must be > 0, --gpus-per-run >= 0 and --max-retries >= -1")
 
 
 def paper_algos(args: argparse.Namespace) -> list[str]:
@@ -214,7 +279,9 @@ def train_command(args: argparse.Namespace, algo: str, seed: int) -> list[str]:
     if args.progress:
         command.append("-P")
     extra_args = shlex.split(args.train_args)
-    if args.jobs > 1 and "--num-threads" not in extra_args:
+    if getattr(args, "ray_address", None) is not None and "--num-threads" not in extra_args:
+        command += ["--num-threads", str(max(1, int(args.cpus_per_run)))]  # the CPUs Ray gives the run
+    elif args.jobs > 1 and "--num-threads" not in extra_args:
         # parallel runs share the CPU cores instead of each using all of them
         command += ["--num-threads", str(max(1, (os.cpu_count() or 1) // args.jobs))]
     command += extra_args
@@ -224,13 +291,34 @@ def train_command(args: argparse.Namespace, algo: str, seed: int) -> list[str]:
     return command
 
 
+def train_on_ray(args: argparse.Namespace, env_name: EnvironmentName) -> dict[str, list[Path]]:
+    """
+    Train every algorithm on every seed as Ray tasks on the cluster of ``--ray-address`` (the runs the log folder holds
+    finished are skipped), see :mod:`sb3_tdmpc.distributed`.
+
+    :return: the run folders of each algorithm, by seed
+    """
+    from sb3_tdmpc import distributed  # Ray is imported only with --ray-address
+
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    grid = [distributed.GridRun(algo, seed, train_command(args, algo, seed)) for algo in args.algos for seed in seeds]
+    options = distributed.RayOptions(
+        args.ray_address, args.cpus_per_run, args.gpus_per_run, args.max_retries, local_runs=args.ray_local_runs
+    )
+    runs = distributed.train_grid(grid, args.log_folder, str(env_name), options)
+    return {algo: [runs[algo, seed] for seed in seeds] for algo in args.algos}
+
+
 def train_all(args: argparse.Namespace, env_name: EnvironmentName) -> dict[str, list[Path]]:
     """
-    Train every algorithm on every seed, ``--jobs`` runs at a time. A run is started only once the previous one has
-    created its folder, so the zoo's run ids never race.
+    Train every algorithm on every seed, ``--jobs`` runs at a time, or on a Ray cluster with ``--ray-address``
+    (:func:`train_on_ray`). A local run is started only once the previous one has created its folder, so the zoo's run
+    ids never race.
 
     :return: the run folders of each algorithm
     """
+    if getattr(args, "ray_address", None) is not None:
+        return train_on_ray(args, env_name)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     jobs = [(algo, seed) for algo in args.algos for seed in seeds]
     runs: dict[str, list[Path]] = {algo: [] for algo in args.algos}
@@ -501,34 +589,6 @@ def results_table(curves: list[Curves], paper: list[Curves], steps: np.ndarray, 
     ]
     writer.margin = 1
     return writer.dumps()
-
-
-class RunFileLoader(yaml.SafeLoader):
-    """
-    Reads the ``args.yml`` / ``config.yml`` the zoo writes into a run folder without running any code from it: the
-    zoo dumps an ``OrderedDict`` (read as a dict) of plain values and tuples; any other Python tag (which a YAML
-    ``UnsafeLoader`` would import and call, so that a shared run folder could run commands on the reader's machine) is
-    read as the text ``<python/...>``.
-    """
-
-
-def _ordered_dict(loader: RunFileLoader, node: yaml.Node) -> dict[str, Any]:
-    arguments = loader.construct_sequence(node, deep=True)  # type: ignore[arg-type]
-    return dict(arguments[0]) if arguments else {}
-
-
-RunFileLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", _ordered_dict)
-RunFileLoader.add_constructor(
-    "tag:yaml.org,2002:python/tuple",
-    lambda loader, node: tuple(loader.construct_sequence(node, deep=True)),  # type: ignore[arg-type]
-)
-RunFileLoader.add_multi_constructor("tag:yaml.org,2002:python/", lambda loader, suffix, node: f"<python/{suffix}>")
-
-
-def saved_yaml(run: Path, name: str) -> dict[str, Any]:
-    """:return: the ``<env>/<name>`` file (``args.yml`` or ``config.yml``) the zoo saved into a run folder, {} if none"""
-    path = next(run.glob(f"*/{name}"), None)
-    return {} if path is None else dict(yaml.load(path.read_text(), Loader=RunFileLoader))
 
 
 def differences(settings: list[dict[str, Any]], keys: tuple[str, ...]) -> list[str]:

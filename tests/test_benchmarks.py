@@ -304,3 +304,25 @@ def test_an_evaluation_within_an_episode_after_a_published_point_matches_it():
     np.testing.assert_allclose(values[0, [0, 2]], [300.0, 900.0])
     assert values[0, 1] == pytest.approx(300 + 600 * 9 / 19)  # between evaluations: interpolated
     assert np.isnan(values[0, 3])  # not reached
+
+
+def test_replication_passes_the_ray_flags_to_compare_instead_of_jobs():
+    replication = load_benchmark("replication")
+    args = replication.parse_args(["--tasks", "cup-catch", "--ray-address", "local", "--gpus-per-run", "0.5"])
+    argv = replication.compare_argv(args, "cup-catch")
+    assert "--jobs" not in argv
+    start = argv.index("--ray-address")
+    assert argv[start : start + 7] == [
+        "--ray-address",
+        "local",
+        "--cpus-per-run",
+        "1.0",
+        "--gpus-per-run",
+        "0.5",
+        "--max-retries",
+    ]
+    from sb3_tdmpc import compare
+
+    assert compare.parse_args(argv).gpus_per_run == 0.5  # compare accepts what the benchmark passes
+    local = replication.compare_argv(replication.parse_args(["--tasks", "cup-catch", "--jobs", "3"]), "cup-catch")
+    assert "--ray-address" not in local and local[local.index("--jobs") + 1] == "3"

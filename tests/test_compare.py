@@ -298,7 +298,7 @@ def test_run_files_are_read_without_running_code_from_them(tmp_path: Path):
             "- - policy", f"- - train_freq\n    - !!python/tuple [1, episode]\n  - - evil\n    - {crafted}  - - policy"
         )
     )
-    from sb3_tdmpc.compare import saved_yaml
+    from sb3_tdmpc.run_folders import saved_yaml
 
     loaded = saved_yaml(run, "config.yml")
     assert not marker.exists()

@@ -1,0 +1,46 @@
+"""Reading the run folders the zoo writes (``<log folder>/<algo>/<env>_<id>/``) without running code from them."""
+
+import re
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class RunFileLoader(yaml.SafeLoader):
+    """
+    Reads the ``args.yml`` / ``config.yml`` the zoo writes into a run folder without running any code from it: the
+    zoo dumps an ``OrderedDict`` (read as a dict) of plain values and tuples; any other Python tag (which a YAML
+    ``UnsafeLoader`` would import and call, so that a shared run folder could run commands on the reader's machine) is
+    read as the text ``<python/...>``.
+    """
+
+
+def _ordered_dict(loader: RunFileLoader, node: yaml.Node) -> dict[str, Any]:
+    arguments = loader.construct_sequence(node, deep=True)  # type: ignore[arg-type]
+    return dict(arguments[0]) if arguments else {}
+
+
+RunFileLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", _ordered_dict)
+RunFileLoader.add_constructor(
+    "tag:yaml.org,2002:python/tuple",
+    lambda loader, node: tuple(loader.construct_sequence(node, deep=True)),  # type: ignore[arg-type]
+)
+RunFileLoader.add_multi_constructor("tag:yaml.org,2002:python/", lambda loader, suffix, node: f"<python/{suffix}>")
+
+
+def saved_yaml(run: Path, name: str) -> dict[str, Any]:
+    """:return: the ``<env>/<name>`` file (``args.yml`` or ``config.yml``) the zoo saved into a run folder, {} if none"""
+    path = next(run.glob(f"*/{name}"), None)
+    return {} if path is None else dict(yaml.load(path.read_text(), Loader=RunFileLoader))
+
+
+def run_id(run: Path) -> int:
+    """:return: the id of a zoo run folder ``<env>_<id>``"""
+    return int(run.name.rsplit("_", 1)[1])
+
+
+def zoo_runs(algo_folder: Path, env_name: str) -> list[Path]:
+    """:return: the zoo run folders ``<env_name>_<id>`` of ``algo_folder``, by id"""
+    pattern = re.compile(rf"{re.escape(env_name)}_\d+")
+    return sorted((path for path in algo_folder.glob(f"{env_name}_*") if pattern.fullmatch(path.name)), key=run_id)
