@@ -17,7 +17,7 @@ the sampler sees all of them::
 
 ``--storage`` also accepts any SQLAlchemy URL (``mysql://...``, ``sqlite:///optuna.db`` for one machine) and a
 ``*.log`` path, which the zoo opens as an Optuna journal file (works on a shared NFS folder without a
-database server). Train with the best trial, or any trial, of a finished study::
+database server). Train with any finished trial of a study (the search prints the best one's number)::
 
     python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/walker-walk-v0 \\
         --storage postgresql://user:password@db-host:5432/tdmpc2_optuna --study-name tdmpc2-walker-walk --trial-id 7
@@ -158,6 +158,39 @@ class TDMPCExperimentManager(ExperimentManager):
 
     Same arguments as ``ExperimentManager``.
     """
+
+    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """
+        The zoo's ``read_hyperparameters``; with ``--storage``, ``--study-name`` and ``--trial-id N`` (training, not
+        ``-optimize``) trial N's settings come before the command line's ``-params``, trial 0 included (the zoo reads
+        only ids above 0), and an id the study does not hold is an error that names the ids it holds.
+        """
+        if not (self.storage and self.study_name and self.trial_id is not None) or self.optimize_hyperparameters:
+            return super().read_hyperparameters()
+        trial_params = self.load_study_trial(self.trial_id)
+        custom, trial_id = self.custom_hyperparams, self.trial_id
+        self.custom_hyperparams, self.trial_id = {**trial_params, **(custom or {})}, None
+        try:
+            return super().read_hyperparameters()
+        finally:
+            self.custom_hyperparams, self.trial_id = custom, trial_id
+
+    def load_study_trial(self, trial_id: int) -> dict[str, Any]:
+        """:return: the algorithm's arguments that trial ``trial_id`` of the ``--study-name`` study sampled"""
+        assert self.storage is not None and self.study_name is not None
+        if self.storage.endswith(".log"):
+            storage: Any = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(self.storage))
+        else:
+            storage = self.storage
+        trials = optuna.load_study(storage=storage, study_name=self.study_name).get_trials(deepcopy=False)
+        complete = [trial.number for trial in trials if trial.state == optuna.trial.TrialState.COMPLETE]
+        if trial_id not in complete:
+            raise ValueError(
+                f"--trial-id {trial_id}: study {self.study_name!r} has no finished trial {trial_id} (finished trials: "
+                f"{complete or 'none'}); the search prints its best trial's number at the end and in report_*.csv"
+            )
+        print(f"Loading the hyperparameters of trial {trial_id} of study {self.study_name!r}")
+        return self.load_trial(self.storage, self.study_name, trial_id)
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> Any:
         hyperparams = {key: value for key, value in hyperparams.items() if key not in EVALUATION_KEYS}

@@ -644,3 +644,37 @@ def test_compare_tdmpc_tdmpc2_and_sac_on_dmc(tmp_path: Path):
     output = check_compare_output(tmp_path, result, ["tdmpc", "tdmpc2", "sac"], "dmc-cartpole-swingup-v0")
     rows = [line.split("|")[1].strip() for line in (output / "results.md").read_text().splitlines() if line.startswith("|")]
     assert "TD-MPC (paper)" in rows
+
+
+def test_trial_id_trains_with_that_trial_of_the_study_trial_0_included(tmp_path: Path):
+    from sb3_tdmpc.zoo import TDMPCExperimentManager, register_zoo
+
+    register_zoo()
+    storage = str(tmp_path / "study.log")
+    study = optuna.create_study(
+        study_name="search",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage)),
+    )
+    distributions = {"learning_rate": optuna.distributions.FloatDistribution(1e-4, 1e-3, log=True)}
+    for learning_rate in (2e-4, 7e-4):
+        study.add_trial(
+            optuna.trial.create_trial(params={"learning_rate": learning_rate}, distributions=distributions, value=1.0)
+        )
+    study.enqueue_trial({"learning_rate": 5e-4})  # waiting: not a finished trial
+    conf = str(HYPERPARAMS_DIR / "tdmpc2.yml")
+
+    def read(trial_id: int | None, custom: dict | None = None) -> dict:
+        manager = TDMPCExperimentManager(
+            None, "tdmpc2", "Pendulum-v1", str(tmp_path / "logs"), storage=storage, study_name="search",
+            trial_id=trial_id, hyperparams=custom, config=conf,
+        )  # fmt: skip
+        return manager.read_hyperparameters()[0]
+
+    default = read(None).get("learning_rate")
+    assert default not in (2e-4, 7e-4)
+    assert read(0)["learning_rate"] == 2e-4  # trial 0 too (the zoo itself reads only ids above 0)
+    assert read(1)["learning_rate"] == 7e-4
+    assert read(1, {"learning_rate": 1e-3})["learning_rate"] == 1e-3  # -params still win
+    for missing in (2, 5):
+        with pytest.raises(ValueError, match=rf"--trial-id {missing}: study 'search' has no finished trial.*\[0, 1\]"):
+            read(missing)

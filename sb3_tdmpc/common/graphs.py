@@ -15,7 +15,6 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import torch as th
-import torch._dynamo
 
 from sb3_tdmpc.common.layers import graph_ops
 
@@ -68,6 +67,8 @@ def uses_cuda_graphs(options: dict[str, Any] | None, device: th.device) -> bool:
 @contextlib.contextmanager
 def tracing_settings() -> Iterator[None]:
     """dynamo's settings for the whole graphs: autograd traced into the graph, room for the recompilations."""
+    import torch._dynamo  # only compiled graphs need dynamo, and importing it takes seconds
+
     with torch._dynamo.config.patch(trace_autograd_ops=True, recompile_limit=RECOMPILE_LIMIT):
         yield
 
