@@ -206,11 +206,20 @@ def test_interrupted_seed_phase_burst_is_resumed(tmp_path):
     loaded = TDMPC2.load(tmp_path / "interrupted", env=make_vec_env("Pendulum-v1"))
     assert loaded.seed_updates_completed == 20
     loaded.replay_buffer = model.replay_buffer
+    sample_action = loaded._sample_action
+    burst_done_when_acting = []
+
+    def recorded_sample_action(*args, **kwargs):
+        burst_done_when_acting.append(loaded.seed_updates_completed)
+        return sample_action(*args, **kwargs)
+
+    loaded._sample_action = recorded_sample_action
     loaded.learn(5, reset_num_timesteps=False)
-    # the first train call does the 30 missing updates of the burst, the next 4 one update each
-    assert loaded.seed_updates_completed == 50 and loaded._n_updates == 54
+    # the 30 missing updates of the burst come before the first action, then one update per step
+    assert burst_done_when_acting == [50] * 5
+    assert loaded.seed_updates_completed == 50 and loaded._n_updates == 55
     loaded.learn(5, reset_num_timesteps=False)
-    assert loaded._n_updates == 59
+    assert loaded._n_updates == 60
 
 
 def test_episodes_shorter_than_the_horizon_warn_once():

@@ -407,7 +407,17 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             # The env is about to be reset: the episode stored last must not run into the next one.
             self.replay_buffer.truncate_last_episodes()
             self._warm_start_mean = None
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if self._seed_burst_unfinished():
+            # A burst that was interrupted (and saved) ends before the model acts again, as it would have uninterrupted.
+            self.train(gradient_steps=0, batch_size=self.batch_size)
+        return result
+
+    def _seed_burst_unfinished(self) -> bool:
+        """:return: whether the seed phase is over but its burst of updates is not (it was interrupted)"""
+        buffer = self.replay_buffer
+        due = self.num_timesteps > self.learning_starts > self.seed_updates_completed
+        return due and buffer is not None and buffer.can_sample()
 
     def predict(  # type: ignore[override]
         self,
