@@ -129,11 +129,20 @@ def test_graph_path_equals_eager(algo):
     np.testing.assert_allclose(graph.predict(obs, deterministic=True)[0], eager.predict(obs, deterministic=True)[0], atol=1e-4)
 
 
-@pytest.mark.parametrize("setting", ["multitask", "bfloat16"])
-def test_graph_path_equals_eager_multitask_and_bfloat16(setting):
+@pytest.mark.parametrize(
+    ("setting", "path"),
+    [
+        ("multitask", "graphs"),
+        pytest.param("multitask", "compiled", marks=pytest.mark.slow),  # its graphs compile for minutes on a CPU
+        ("bfloat16", "graphs"),
+        ("bfloat16", "compiled"),
+    ],
+)
+def test_graph_path_equals_eager_multitask_and_bfloat16(setting, path):
     """
     Updates agree to round-off (bfloat16's rounding reaches 1e-3 in 50 updates); plans of the same weights agree (two
-    models whose weights differ by round-off may plan apart: the elites are a discrete choice).
+    models whose weights differ by round-off may plan apart: the elites are a discrete choice). ``compiled``: the same
+    graphs through ``torch.compile`` (aot_eager, fullgraph).
     """
     kwargs = dict(algorithm_kwargs(TDMPC2), seed=0)
     if setting == "multitask":
@@ -150,12 +159,20 @@ def test_graph_path_equals_eager_multitask_and_bfloat16(setting):
         policy, tolerance = "MlpPolicy", 1e-2
         kwargs["precision"] = "bfloat16-simulated"  # bfloat16's rounding on any CPU
     eager = TDMPC2(policy, env(), **kwargs).learn(70)
-    graph = on_graph_path(TDMPC2(policy, env(), **kwargs)).learn(70)
+    if path == "graphs":
+        graph = on_graph_path(TDMPC2(policy, env(), **kwargs)).learn(70)
+    else:
+        graph = TDMPC2(policy, env(), compile={"backend": "aot_eager"}, **kwargs).learn(70)
+        assert graph.whole_graphs is not None
     assert graph._n_updates == eager._n_updates > 20
     assert max_parameter_difference(eager, graph) < tolerance
     obs = eager.get_env().reset()
     action = eager.predict(obs, deterministic=True)[0]
-    np.testing.assert_allclose(on_graph_path(eager).predict(obs, deterministic=True)[0], action, atol=1e-5)
+    if path == "graphs":
+        np.testing.assert_allclose(on_graph_path(eager).predict(obs, deterministic=True)[0], action, atol=1e-5)
+    else:
+        graph.policy.load_state_dict(eager.policy.state_dict())  # the same weights: the same plan
+        np.testing.assert_allclose(graph.predict(obs, deterministic=True)[0], action, atol=1e-5)
 
 
 @pytest.mark.parametrize("algo", [TDMPC2, TDMPC])

@@ -173,8 +173,10 @@ def cast_weight(weight: th.Tensor, dtype: th.dtype, simulated: bool = False) -> 
     """
     if weight.dtype == dtype:
         return weight
+    if th.compiler.is_compiling():  # the compiler fuses the casts (and cannot trace the ContextVar's get)
+        return to_product(weight, dtype, simulated)
     cache = _weight_casts.get()
-    if cache is None or (weight.requires_grad and th.is_grad_enabled()) or th.compiler.is_compiling():
+    if cache is None or (weight.requires_grad and th.is_grad_enabled()):
         return to_product(weight, dtype, simulated)
     key = (weight.data_ptr(), weight.shape, weight.stride(), dtype, simulated)
     cast = cache.get(key)
