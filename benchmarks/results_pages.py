@@ -514,6 +514,72 @@ def range_cell(values: np.ndarray) -> str:
     return f"{number(float(finite.mean()))} [{number(float(finite.min()))}, {number(float(finite.max()))}] (n={finite.size})"
 
 
+def continued_text(kill: Json) -> str:
+    """The step a killed run was continued at, and from which save: a checkpoint, the final save or the start."""
+    saved = kill["continued_from"]
+    source = "start" if saved is None else "checkpoint" if Path(saved).name.startswith("rl_model_") else "final save"
+    return f"{kill['continued_at_step']:,} ({source})"
+
+
+def fault_soak_page(name: str, result: Json) -> list[str]:
+    """benchmarks/fault_soak.py: an uninterrupted run against a chain of killed and continued runs, then each kill."""
+    settings, reference, chain = result["settings"], result["reference"], result["chain"]
+    kills = ", ".join(f"{count} {signal_name}" for signal_name, count in chain["kills_by_signal"].items())
+    rows = [
+        ["kills", "0", f"{chain['kills']} ({kills})"],
+        [
+            "kills aimed at a checkpoint's save / saves cut short",
+            "",
+            f"{chain['kills_aimed_at_saves']} / {chain['saves_cut_by_a_kill']}",
+        ],
+        ["continued runs (``-i``)", "0", str(chain["resumes"])],
+        ["files checked / corrupted", "", f"{chain['files_checked']} / {chain['files_corrupted']}"],
+        ["temporary files left by SIGKILL", "", str(chain["temporary_files_left_by_sigkill"])],
+        [
+            f"env steps trained again per kill, max / mean (checkpoint interval {settings['save_freq']})",
+            "",
+            f"{chain['steps_trained_again_max']} / {chain['steps_trained_again_mean']}",
+        ],
+        ["updates lost per kill, max / mean", "", f"{chain['updates_lost_max']} / {chain['updates_lost_mean']}"],
+        ["final step count", str(reference["steps"]), str(chain["final_steps"])],
+        ["final replay buffer (transitions)", str(reference["transitions"]), str(chain["final_transitions"])],
+        ["final updates", str(reference["updates"]), str(chain["final_updates"])],
+        ["wall time (s)", number(reference["seconds"]), number(chain["seconds"])],
+    ]
+    per_kill = [
+        [
+            str(index),
+            kill["signal"] + (" (at a save)" if kill["aimed_at_save"] else ""),
+            f"{kill['started_at_step']:,}",
+            f"{kill['reached_step']:,}",
+            continued_text(kill),
+            str(kill["steps_trained_again"]),
+            str(kill["updates_lost"]),
+        ]
+        for index, kill in enumerate(result["kills"], 1)
+    ]
+    verdict = "; ".join(result["failures"]) or "no corrupted file, no kill cost more steps than the checkpoint interval"
+    intro = (
+        f"{settings['algo']} on {settings['env']}, {settings['steps']:,} env steps, a checkpoint every "
+        f"{settings['save_freq']:,} steps; kills at a {settings['moment']} random step (mean {settings['mean_steps']} "
+        f"steps after a run's start), {settings['aim_at_saves']:.0%} of them aimed at a checkpoint's save. "
+        f"{'Passed' if result['passed'] else 'Failed'}: {verdict}."
+    )
+    return [
+        *provenance(result),
+        f"Each run: ``{result['train_command']}``, continued with ``-i`` from the newest complete save.",
+        "",
+        intro,
+        "",
+        *list_table(["", "uninterrupted", "killed and continued"], rows),
+        "Each kill: the step its run started at, the step it reached, the step of the save the chain continued from.",
+        "",
+        *list_table(
+            ["kill", "signal", "run started at", "killed at", "continued at", "steps trained again", "updates lost"], per_kill
+        ),
+    ]
+
+
 # The table (and plot) of each kind of results file, by the start of its name.
 PAGES: dict[str, Callable[[str, Json], list[str]]] = {
     "learning_": learning_page,
@@ -524,6 +590,7 @@ PAGES: dict[str, Callable[[str, Json], list[str]]] = {
     "multitask_": multitask_page,
     "adaptation_": adaptation_page,
     "compare_": compare_page,
+    "fault_soak_": fault_soak_page,
 }
 PLOTS: dict[str, Callable[[Json, Path], None]] = {
     "learning_": plot_learning,

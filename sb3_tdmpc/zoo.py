@@ -44,11 +44,11 @@ from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS, get_wrapper_class
 from rl_zoo3.utils import create_test_env as zoo_create_test_env
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCallback
+from stable_baselines3.common.callbacks import ProgressBarCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_tdmpc import common
-from sb3_tdmpc.common.callbacks import MultitaskEvalCallback
+from sb3_tdmpc.common.callbacks import MultitaskEvalCallback, WholeCheckpointCallback
 from sb3_tdmpc.envs import MULTITASK_GROUPS, make_multitask_vec_env, register_envs
 from sb3_tdmpc.envs.multitask import group_env_kwargs
 
@@ -154,7 +154,8 @@ class TDMPCExperimentManager(ExperimentManager):
       ``rl_model_replay_buffer_N_steps.pkl``), the evaluations stay on the run's schedule and the new run's
       ``evaluations.npz`` starts with those of the earlier run up to the model's step;
     - ``--save-freq`` checkpoints hold the replay buffer too when ``--save-replay-buffer`` is given, and the VecNormalize
-      statistics where the env is normalised.
+      statistics where the env is normalised; a Ctrl-C or SIGTERM during a checkpoint's save stops the run once all its
+      files are written (:class:`~sb3_tdmpc.common.callbacks.WholeCheckpointCallback`).
 
     Same arguments as ``ExperimentManager``.
     """
@@ -237,7 +238,7 @@ class TDMPCExperimentManager(ExperimentManager):
             self.callbacks.append(ProgressBarCallback())
         if self.save_freq > 0:
             self.save_freq = max(self.save_freq // self.n_envs, 1)
-            checkpoint = CheckpointCallback(
+            checkpoint = WholeCheckpointCallback(
                 self.save_freq,
                 self.save_path,
                 "rl_model",
@@ -265,14 +266,21 @@ class TDMPCExperimentManager(ExperimentManager):
             self.callbacks.append(evaluation)
 
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
-        model = super()._load_pretrained_agent(hyperparams, env)
+        model = super()._load_pretrained_agent(hyperparams, env)  # with the replay_buffer.pkl beside the model
         checkpoint = re.fullmatch(r"rl_model_(\d+)_steps\.zip", Path(self.trained_agent).name)
         beside = Path(self.trained_agent).parent
-        if checkpoint is not None and not (beside / "replay_buffer.pkl").is_file():
+        if checkpoint is not None and hasattr(model, "load_replay_buffer"):
             buffer = beside / f"rl_model_replay_buffer_{checkpoint.group(1)}_steps.pkl"
-            if buffer.is_file() and hasattr(model, "load_replay_buffer"):
+            if buffer.is_file():  # the checkpoint's own buffer, also where the run's final buffer lies beside it
                 print(f"Loading replay buffer {buffer.name}")
                 model.load_replay_buffer(buffer, truncate_last_traj=self.truncate_last_trajectory)
+            elif (beside / "replay_buffer.pkl").is_file():
+                warnings.warn(
+                    f"Continuing {self.algo} from the checkpoint {self.trained_agent} (step {checkpoint.group(1)}) with "
+                    "the replay_buffer.pkl beside it, which its run saved at its end (a later step): the checkpoint has no "
+                    f"{buffer.name}. Train with --save-replay-buffer to keep each checkpoint's buffer.",
+                    stacklevel=1,
+                )
         if getattr(model, "replay_buffer", None) is not None and model.replay_buffer.size() == 0:
             warnings.warn(
                 f"Continuing {self.algo} from {self.trained_agent} with an empty replay buffer: no replay_buffer.pkl (or "

@@ -1,6 +1,7 @@
 """SB3 callbacks, logger/tensorboard and VecNormalize with TDMPC2, as in SB3's tests/test_callbacks.py."""
 
 import os
+import signal
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_tdmpc import TDMPC2
-from sb3_tdmpc.common.callbacks import EvalAfterUpdatesCallback
+from sb3_tdmpc.common.callbacks import EvalAfterUpdatesCallback, WholeCheckpointCallback
 from tests.conftest import small_kwargs
 
 
@@ -49,6 +50,25 @@ def test_eval_and_checkpoint_callbacks(tmp_path):
     TDMPC2.load(tmp_path / "ckpt" / "rl_model_100_steps.zip").load_replay_buffer(
         tmp_path / "ckpt" / "rl_model_replay_buffer_100_steps.pkl"
     )
+
+
+class InterruptedSave(TDMPC2):
+    """Gets a Ctrl-C while its model is being written (as a user's or a scheduler's stop may land)."""
+
+    def _excluded_save_params(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        return super()._excluded_save_params()
+
+
+@pytest.mark.parametrize("callback_class", [CheckpointCallback, WholeCheckpointCallback])
+def test_a_ctrl_c_during_a_checkpoint_keeps_its_replay_buffer(tmp_path, callback_class):
+    model = InterruptedSave("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    checkpoint = callback_class(save_freq=30, save_path=str(tmp_path), save_replay_buffer=True)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(60, callback=checkpoint)
+    assert model.num_timesteps == 30 and (tmp_path / "rl_model_30_steps.zip").is_file()
+    whole = (tmp_path / "rl_model_replay_buffer_30_steps.pkl").is_file()
+    assert whole == (callback_class is WholeCheckpointCallback)  # SB3's callback stops after the model's file
 
 
 @pytest.mark.parametrize("callback_class", [EvalCallback, EvalAfterUpdatesCallback])

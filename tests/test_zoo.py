@@ -332,13 +332,20 @@ def test_continuing_from_a_checkpoint_loads_its_replay_buffer(tmp_path: Path):
     common = ["--algo", "tdmpc2", "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "-1", *TDMPC2_TINY]
     train(*common, "-n", "120", "--save-freq", "60", "--save-replay-buffer", cwd=tmp_path)
     run = tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_1"
-    assert (run / "rl_model_replay_buffer_60_steps.pkl").is_file()
-    (run / "replay_buffer.pkl").unlink()  # as after a crash: only the checkpoints are left
-    result = train(*common, "-n", "20", "-i", str(run / "rl_model_60_steps.zip"), cwd=tmp_path)
+    assert (run / "rl_model_replay_buffer_60_steps.pkl").is_file() and (run / "replay_buffer.pkl").is_file()
+    # The checkpoint's own buffer, not the run's final one (step 120) beside it.
+    continued = ["-n", "20", "-i", str(run / "rl_model_60_steps.zip"), "--save-replay-buffer"]
+    result = train(*common, *continued, cwd=tmp_path)
     assert "Loading replay buffer rl_model_replay_buffer_60_steps.pkl" in result.stdout
-    model = sb3_tdmpc.TDMPC2.load(tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_2" / "Pendulum-v1.zip")
+    second = tmp_path / "logs" / "tdmpc2" / "Pendulum-v1_2"
+    model = sb3_tdmpc.TDMPC2.load(second / "Pendulum-v1.zip")
     assert model.num_timesteps == 80
+    model.load_replay_buffer(second / "replay_buffer.pkl")
+    assert model.replay_buffer.size() == 79  # the checkpoint's 59 (step 60's transition comes after it) and 20 more
     (run / "rl_model_replay_buffer_60_steps.pkl").unlink()
+    result = train(*common, "-n", "20", "-i", str(run / "rl_model_60_steps.zip"), cwd=tmp_path)
+    assert "the replay_buffer.pkl beside it, which its run saved at its end" in result.stderr
+    (run / "replay_buffer.pkl").unlink()  # as after a crash: the checkpoint without its buffer
     result = train(*common, "-n", "20", "-i", str(run / "rl_model_60_steps.zip"), cwd=tmp_path)
     assert "with an empty replay buffer" in result.stderr
 

@@ -1,7 +1,7 @@
 """
-Evaluation callbacks of the zoo commands: after the updates of the episode under way at the evaluation step where the
+Callbacks of the zoo commands: evaluation after the updates of the episode under way at the evaluation step where the
 model updates after episodes (the official TD-MPC protocol), and per task on a multitask env
-(:func:`~sb3_tdmpc.envs.make_multitask_vec_env`).
+(:func:`~sb3_tdmpc.envs.make_multitask_vec_env`); checkpoints whose files a Ctrl-C never separates.
 """
 
 import warnings
@@ -9,15 +9,31 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
+from sb3_tdmpc.common.interrupts import interrupts_deferred
 from sb3_tdmpc.envs import paper_task_name
 
 
 def short_task_name(task: str) -> str:
     """:return: the paper's name of a task id (``dmc/walker-walk-v0`` -> ``walker-walk``), else the id itself"""
     return paper_task_name(task) or task
+
+
+class WholeCheckpointCallback(CheckpointCallback):
+    """
+    SB3's ``CheckpointCallback``, whose files of one checkpoint (the model, its replay buffer, the VecNormalize
+    statistics) are all written before a Ctrl-C (or SIGTERM, see :func:`~sb3_tdmpc.common.interrupts.termination_as_interrupt`)
+    that arrives during the save is raised. Each save is atomic on its own; SB3's callback would stop after the model's
+    file and leave the checkpoint without its replay buffer. Same arguments as ``CheckpointCallback``.
+    """
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq:
+            return True
+        with interrupts_deferred():
+            return super()._on_step()
 
 
 class EvalAfterUpdatesCallback(EvalCallback):
