@@ -12,7 +12,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 import sb3_tdmpc.common.base as base_module
 from sb3_tdmpc import TDMPC, TDMPC2
-from sb3_tdmpc.common.buffers import sequence_buffer_nbytes
+from sb3_tdmpc.common.buffers import SequenceReplayBuffer, sequence_buffer_nbytes
 from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs, small_tdmpc_kwargs
 
 
@@ -229,7 +229,7 @@ def test_replay_buffer_too_large_for_memory(monkeypatch, capsys):
     expected = sequence_buffer_nbytes(100_000, ImageObsEnv.observation_space, ImageObsEnv.action_space)
     assert expected == 100_000 * (2 * 40 * 40 * 3 + 3 * 4 + 3 * 4 + 4)
     with pytest.raises(MemoryError, match=r"buffer_size=100,000 transitions needs about 0.9 GiB, but only 0.5 GiB"):
-        TDMPC2("CnnPolicy", ImageObsEnv(), buffer_size=100_000, verbose=1)
+        TDMPC2("CnnPolicy", ImageObsEnv(), buffer_size=100_000, replay_buffer_class=SequenceReplayBuffer, verbose=1)
     assert "replay buffer of 100,000 transitions needs about 0.90 GiB" in capsys.readouterr().out
     model = TDMPC2(
         "CnnPolicy", ImageObsEnv(), buffer_size=1000, **{k: v for k, v in small_kwargs().items() if k != "buffer_size"}

@@ -73,6 +73,10 @@ YML_ENV_IDS = [
             "humanoid-walk dog-run"
         ).split()
     ],
+    *[
+        f"dmc/{task}-pixels-v0"
+        for task in "cartpole-swingup reacher-easy cup-catch finger-spin walker-walk cheetah-run".split()
+    ],
     *[f"mw/{task}-v3" for task in "reach push pick-place door-open drawer-close button-press window-open assembly".split()],
     "FetchReach-v4",
     "FetchPush-v4",
@@ -188,6 +192,7 @@ def test_yml_files_cover_the_same_env_ids():
         for env_id, hyperparams in config.items():
             assert {"n_timesteps", "policy"} <= set(hyperparams), f"{algo} {env_id}"
             expected_policy = "MultiInputPolicy" if env_id.startswith(("Fetch", "mt/")) else "MlpPolicy"
+            expected_policy = "CnnPolicy" if env_id.endswith("-pixels-v0") else expected_policy
             assert hyperparams["policy"] == expected_policy
     for env_id in YML_ENV_IDS:
         hyperparams = configs["tdmpc2"][env_id]

@@ -18,13 +18,16 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_tdmpc.common.buffers import (
     DictSequenceReplayBuffer,
+    ImageSequenceReplayBuffer,
     SequenceReplayBuffer,
     available_memory_bytes,
+    image_sequence_buffer_nbytes,
     sequence_buffer_nbytes,
 )
 from sb3_tdmpc.common.graphs import WholeGraphs, compile_options, graph_optimizer_step
@@ -135,11 +138,13 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
     replay_buffer: SequenceReplayBuffer | DictSequenceReplayBuffer
     # Settings that may be "auto" (resolved from the env in _setup_model); the user's value is kept as `<name>_setting`.
     AUTO_SETTINGS: ClassVar[tuple[str, ...]] = ()
-    # Replay buffer classes used when none is given: for vector/image observations and for Dict observations.
+    # Replay buffer classes used when none is given: for vector and for Dict observations, and for channel-first uint8
+    # images (each frame of a frame stack stored once).
     default_replay_buffer_classes: ClassVar[tuple[type[ReplayBuffer], type[ReplayBuffer]]] = (
         SequenceReplayBuffer,
         DictSequenceReplayBuffer,
     )
+    default_image_replay_buffer_class: ClassVar[type[ReplayBuffer]] = ImageSequenceReplayBuffer
 
     def __init__(
         self,
@@ -291,8 +296,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         policy_name = self.policy_class.policy_name  # type: ignore[union-attr]
         check_observation_space(self.observation_space, policy_name, type(self).__name__)
         if self.replay_buffer_class is None:
-            plain, for_dict = self.default_replay_buffer_classes
-            self.replay_buffer_class = for_dict if isinstance(self.observation_space, spaces.Dict) else plain
+            self.replay_buffer_class = self._default_replay_buffer_class()
         self._check_replay_buffer_class()
         if self.replay_buffer is None:
             self._check_replay_buffer_memory()
@@ -339,6 +343,17 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             self.whole_graphs = WholeGraphs(self.policy.graph_plan, self._graph_update, optimizers, options, self.device)
         self.policy.whole_graphs = self.whole_graphs
 
+    def _default_replay_buffer_class(self) -> type[ReplayBuffer]:
+        """The replay buffer of the observation space: Dict, channel-first uint8 images (SB3 transposes channel-last
+        ones before this), or anything else."""
+        plain, for_dict = self.default_replay_buffer_classes
+        space = self.observation_space
+        if isinstance(space, spaces.Dict):
+            return for_dict
+        if is_image_space(space, check_channels=False) and is_image_space_channels_first(space):  # type: ignore[arg-type]
+            return self.default_image_replay_buffer_class
+        return plain
+
     def _check_replay_buffer_class(self) -> None:
         """The replay buffer must sample windows (a sequence buffer); SB3's transition buffers cannot train the model."""
         buffer_class = self.replay_buffer_class
@@ -355,18 +370,29 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             )
         raise ValueError(
             f"replay_buffer_class={name} is not a sequence replay buffer: use SequenceReplayBuffer, "
-            "DictSequenceReplayBuffer, their prioritized variants or HerSequenceReplayBuffer (sb3_tdmpc.common)."
+            "ImageSequenceReplayBuffer, DictSequenceReplayBuffer, their prioritized variants or HerSequenceReplayBuffer "
+            "(sb3_tdmpc.common)."
         )
 
     def _check_replay_buffer_memory(self) -> None:
         """Log the replay buffer's memory at verbose >= 1; refuse one that cannot fit before it is allocated."""
         name = type(self).__name__
-        needed = sequence_buffer_nbytes(self.buffer_size, self.observation_space, self.action_space, self.n_envs)
+        spaces_and_envs = (self.buffer_size, self.observation_space, self.action_space, self.n_envs)
+        per_episode = ""
+        if issubclass(self.replay_buffer_class, ImageSequenceReplayBuffer):  # type: ignore[arg-type]
+            frame_stack = self.replay_buffer_kwargs.get("frame_stack", "auto")
+            needed, episode_start_bytes = image_sequence_buffer_nbytes(*spaces_and_envs, frame_stack=frame_stack)
+            per_episode = f"; plus {episode_start_bytes / 2**10:.0f} KiB per episode, its first observation"
+        else:
+            needed = sequence_buffer_nbytes(*spaces_and_envs)
         # what a buffer class stores besides the sequence buffer's arrays (e.g. the trees of prioritized replay)
         needed += getattr(self.replay_buffer_class, "extra_nbytes_per_transition", 0) * self.buffer_size
         available = available_memory_bytes()
         if self.verbose >= 1:
-            print(f"{name}: replay buffer of {self.buffer_size:,} transitions needs about {needed / 2**30:.2f} GiB.")
+            print(
+                f"{name}: replay buffer of {self.buffer_size:,} transitions needs about {needed / 2**30:.2f} GiB "
+                f"({self.replay_buffer_class.__name__}{per_episode})."  # type: ignore[union-attr]
+            )
         if available is not None and needed > available:
             fitting = int(self.buffer_size * available / needed * 0.8)
             raise MemoryError(

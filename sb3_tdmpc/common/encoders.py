@@ -90,8 +90,8 @@ def random_shift(images: th.Tensor, pad: int, generator: th.Generator | None = N
 
 class PixelEncoder(nn.Module):
     """
-    TD-MPC2's pixel encoder body: random shift (training only), pixels centred to [-0.5, 0.5], then
-    ``Conv(7, s2) -> ReLU -> Conv(5, s2) -> ReLU -> Conv(3, s2) -> ReLU -> Conv(3, s1)`` flattened. The world model
+    TD-MPC2's pixel encoder body: random shift (by up to 3 pixels as in the official code, but in updates only: the
+    official code also shifts the images it plans from), pixels centred to [-0.5, 0.5], then ``Conv(7, s2) -> ReLU -> Conv(5, s2) -> ReLU -> Conv(3, s2) -> ReLU -> Conv(3, s1)`` flattened. The world model
     adds the normed SimNorm output block, so any image size maps to ``latent_dim``.
 
     :param observation_space: channel-first image Box (SB3 transposes channel-last images)
@@ -99,7 +99,7 @@ class PixelEncoder(nn.Module):
     :param shift_pad: maximum random shift in pixels (0 disables the augmentation)
     """
 
-    def __init__(self, observation_space: spaces.Box, num_channels: int = 32, shift_pad: int = 4):
+    def __init__(self, observation_space: spaces.Box, num_channels: int = 32, shift_pad: int = 3):
         super().__init__()
         in_channels, height, width = observation_space.shape
         if min(height, width) < 39:
@@ -128,3 +128,48 @@ class PixelEncoder(nn.Module):
         if self.training and self.shift_pad > 0:
             x = random_shift(x, self.shift_pad)
         return self.convs(x - 0.5).view(*leading_shape, -1)
+
+
+def official_tdmpc_shift_pad(observation_space: spaces.Box) -> int:
+    """The official TD-MPC random-shift padding, ``int(img_size / 21)``: 4 pixels at 84x84, 3 at 64x64."""
+    return int(min(observation_space.shape[1:]) / 21)
+
+
+class TDMPCPixelEncoder(nn.Module):
+    """
+    The official TD-MPC pixel encoder body (its ``enc`` for ``modality=pixels``): images scaled to [0, 1] (SB3's
+    preprocessing; not centred), then four ``Conv -> ReLU`` layers of ``num_channels`` with kernels 7, 5, 3, 3, all
+    stride 2, flattened (32 x 3 x 3 features at 84x84). TOLD adds the linear projection to the latent. The encoder
+    does not augment: TD-MPC shifts the images of each update (:func:`random_shift`), and gives the same shifted next
+    observations to the online and the target encoder.
+
+    :param observation_space: channel-first image Box, e.g. 3 stacked RGB frames ``(9, 84, 84)``
+    :param num_channels: channels of every conv layer (official: 32)
+    """
+
+    def __init__(self, observation_space: spaces.Box, num_channels: int = 32):
+        super().__init__()
+        in_channels, height, width = observation_space.shape
+        if min(height, width) < 39:
+            raise ValueError(
+                f"TDMPC 'CnnPolicy' needs images of at least 39x39 pixels for its conv stack, got {height}x{width} "
+                "(TD-MPC uses 84x84): render larger frames (render_size=84 for the dmc/...-pixels-v0 ids)."
+            )
+        self.convs = nn.Sequential(
+            Conv2d(in_channels, num_channels, 7, stride=2),
+            nn.ReLU(),
+            Conv2d(num_channels, num_channels, 5, stride=2),
+            nn.ReLU(),
+            Conv2d(num_channels, num_channels, 3, stride=2),
+            nn.ReLU(),
+            Conv2d(num_channels, num_channels, 3, stride=2),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with th.no_grad():
+            self.out_dim = int(self.convs(th.zeros(1, *observation_space.shape)).shape[1])
+
+    def forward(self, images: th.Tensor) -> th.Tensor:
+        """:param images: (..., C, H, W) images already scaled to [0, 1] by SB3's preprocessing"""
+        leading_shape = images.shape[:-3]
+        return self.convs(images.reshape(-1, *images.shape[-3:])).view(*leading_shape, -1)

@@ -18,7 +18,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, ImageSequenceReplayBuffer, SequenceReplayBuffer
 
 
 class PrioritizedSequenceReplayBufferSamples(NamedTuple):
@@ -221,6 +221,15 @@ class PrioritizedSequenceReplayBuffer(_PrioritizedWindowMixin, SequenceReplayBuf
 
     :param alpha: priority exponent (0: uniform sampling)
     :param beta: importance-weight exponent (0: no correction)
+    """
+
+
+class PrioritizedImageSequenceReplayBuffer(_PrioritizedWindowMixin, ImageSequenceReplayBuffer):
+    """
+    :class:`~sb3_tdmpc.common.buffers.ImageSequenceReplayBuffer` (each frame of stacked image observations stored
+    once) with prioritized replay of its windows, TD-MPC's default for image observations: the arguments of
+    ``ImageSequenceReplayBuffer`` (``frame_stack`` included), and ``alpha`` and ``beta`` as
+    :class:`PrioritizedSequenceReplayBuffer`.
     """
 
 

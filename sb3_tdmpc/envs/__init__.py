@@ -4,6 +4,10 @@ Gymnasium ids for the TD-MPC2 paper's benchmark protocol.
 - ``dmc/<domain>-<task>-v0`` (``dmc/walker-walk-v0``, ``dmc/cup-catch-v0``, ``dmc/cartpole-balance-sparse-v0``):
   DeepMind Control Suite through shimmy, Dict observation flattened to float32, action repeat 2,
   500 agent steps (1000 simulator steps) per episode.
+- ``dmc/<domain>-<task>-pixels-v0`` (``dmc/walker-walk-pixels-v0``): the same tasks observed from pixels, at the
+  TD-MPC2 paper's protocol: 64x64 RGB frames (rendered with ``MUJOCO_GL=egl`` on headless machines), the last 3 stacked
+  channel-first as uint8 ``(9, 64, 64)``, action repeat 2; ``render_size``, ``frame_stack``, ``camera_id`` and
+  ``action_repeat`` are env kwargs (TD-MPC's protocol: ``render_size=84`` at its per-domain action repeat).
 - ``mw/<task>-v3`` (``mw/reach-v3``, ``mw/pick-place-v3``): Meta-World v3 MT1, goal observable,
   action repeat 2, 100 agent steps per episode, ``info["is_success"]`` from ``info["success"]``.
 - ``mt/<group>-v<n>`` (``mt/dmc-cartpole-v0``, ``mt/mw-mt10-v3``): a group of the above run as one VecEnv, a column
@@ -20,7 +24,7 @@ import re
 from gymnasium.envs.registration import register, registry
 
 from sb3_tdmpc.envs.multitask import MULTITASK_GROUPS, MultitaskVecEnv, make_multitask_vec_env
-from sb3_tdmpc.envs.wrappers import ActionRepeat, MetaWorldAdapter
+from sb3_tdmpc.envs.wrappers import ActionRepeat, MetaWorldAdapter, PixelObservation
 
 # Paper task name -> (dm_control domain, task): the paper's DMControl tasks that ship with dm_control.
 # All of them end after 1000 simulator steps (tested), i.e. 500 agent steps with action repeat 2.
@@ -121,6 +125,14 @@ def dmc_id(task: str) -> str:
     return f"dmc/{task}-v0"
 
 
+def dmc_pixels_id(task: str) -> str:
+    """
+    :param task: paper task name, e.g. ``"walker-walk"``
+    :return: the registered id of the task from pixels, e.g. ``"dmc/walker-walk-pixels-v0"``
+    """
+    return f"dmc/{task}-pixels-v0"
+
+
 def metaworld_id(task: str) -> str:
     """
     :param task: Meta-World task name without version, e.g. ``"reach"``
@@ -131,9 +143,15 @@ def metaworld_id(task: str) -> str:
 
 def registered_env_ids() -> list[str]:
     """
-    :return: every single-task id that :func:`register_envs` registers (the ``mt/`` groups are in MULTITASK_GROUPS)
+    :return: every single-task id with state observations that :func:`register_envs` registers (the pixel ids are
+        :func:`pixel_env_ids`, the ``mt/`` groups are in MULTITASK_GROUPS)
     """
     return [dmc_id(task) for task in DMC_TASKS] + [metaworld_id(task) for task in METAWORLD_TASKS]
+
+
+def pixel_env_ids() -> list[str]:
+    """:return: the ``dmc/<task>-pixels-v0`` ids that :func:`register_envs` registers, one per DMControl task"""
+    return [dmc_pixels_id(task) for task in DMC_TASKS]
 
 
 def paper_task_name(env_id: str) -> str | None:
@@ -141,7 +159,8 @@ def paper_task_name(env_id: str) -> str | None:
     Name of the task in the published TD-MPC2 results (``<algo>/<task>.csv``).
 
     :param env_id: a Gymnasium id, e.g. ``"dmc/walker-walk-v0"`` or ``"mw/reach-v3"``
-    :return: ``"walker-walk"``, ``"mw-reach"``, or None when the id is not one of ours
+    :return: ``"walker-walk"``, ``"mw-reach"``, or None when the id is not one of ours; a pixel id keeps its suffix
+        (``"walker-walk-pixels"``: the published results are from states)
     """
     match = re.fullmatch(r"(dmc|mw)/(.+)-v\d+", env_id)
     if match is None:
@@ -163,6 +182,13 @@ def register_envs() -> None:
             register(
                 id=dmc_id(task),
                 entry_point="sb3_tdmpc.envs.dmc:make_dmc_env",
+                max_episode_steps=DMC_EPISODE_STEPS,
+                kwargs={"domain": domain, "task": dm_task},
+            )
+        if dmc_pixels_id(task) not in registry:
+            register(
+                id=dmc_pixels_id(task),
+                entry_point="sb3_tdmpc.envs.dmc:make_dmc_pixels_env",
                 max_episode_steps=DMC_EPISODE_STEPS,
                 kwargs={"domain": domain, "task": dm_task},
             )
@@ -188,10 +214,13 @@ __all__ = [
     "ActionRepeat",
     "MetaWorldAdapter",
     "MultitaskVecEnv",
+    "PixelObservation",
     "dmc_id",
+    "dmc_pixels_id",
     "make_multitask_vec_env",
     "metaworld_id",
     "paper_task_name",
+    "pixel_env_ids",
     "register_envs",
     "registered_env_ids",
 ]

@@ -1,5 +1,7 @@
-"""DeepMind Control Suite tasks through shimmy, with the TD-MPC2 paper's protocol."""
+"""DeepMind Control Suite tasks through shimmy, with the TD-MPC2 paper's protocol, from states or from pixels."""
 
+import os
+import sys
 from functools import partial
 from typing import Any
 
@@ -7,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_tdmpc.envs.wrappers import ActionRepeat
+from sb3_tdmpc.envs.wrappers import ActionRepeat, PixelObservation
 
 INSTALL_HINT = "pip install sb3-tdmpc[envs]"
 
@@ -16,6 +18,12 @@ PAPER_ACTION_REPEAT = 2
 # Action repeat of the official TD-MPC code per domain (its cfgs/tasks/*.yaml), and on every other domain.
 TDMPC_DOMAIN_ACTION_REPEAT = {"cartpole": 8, "walker": 2, "finger": 2, "humanoid": 2, "dog": 2}
 TDMPC_DEFAULT_ACTION_REPEAT = 4
+# Pixel protocol of the dmc/<task>-pixels-v0 ids (TD-MPC2: 64x64 RGB, the last 3 frames; TD-MPC renders 84x84).
+PAPER_RENDER_SIZE = 64
+PAPER_FRAME_STACK = 3
+TDMPC_RENDER_SIZE = 84
+# Camera of both papers' pixel observations per domain (quadruped: the one that follows the body), 0 elsewhere.
+DOMAIN_CAMERA_ID = {"quadruped": 2}
 
 
 def tdmpc_action_repeat(task: str) -> int:
@@ -59,6 +67,64 @@ def make_dmc_env(
     :param task_kwargs: Passed to ``dm_control.suite.load`` (e.g. ``{"random": 0}``).
     :return: the wrapped environment
     """
+    env = ActionRepeat(_load_suite_task(domain, task, render_mode, render_kwargs, task_kwargs), action_repeat)
+    env = gym.wrappers.FlattenObservation(env)
+    assert isinstance(env.observation_space, spaces.Box) and isinstance(env.action_space, spaces.Box)
+    float32_obs_space = spaces.Box(-np.inf, np.inf, shape=env.observation_space.shape, dtype=np.float32)
+    env = gym.wrappers.TransformObservation(env, partial(np.asarray, dtype=np.float32), float32_obs_space)
+    return _float32_actions(env)
+
+
+def make_dmc_pixels_env(
+    domain: str,
+    task: str,
+    action_repeat: int = PAPER_ACTION_REPEAT,
+    render_size: int = PAPER_RENDER_SIZE,
+    frame_stack: int = PAPER_FRAME_STACK,
+    camera_id: int | None = None,
+    task_kwargs: dict[str, Any] | None = None,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """
+    Build a DMControl task observed from pixels, by default at the TD-MPC2 paper's protocol: after every agent step
+    (``action_repeat`` simulator steps) a ``render_size`` x ``render_size`` RGB frame is rendered, and the observation
+    is the last ``frame_stack`` frames concatenated channel-first, oldest first, as uint8: shape
+    ``(3 * frame_stack, render_size, render_size)``. At reset the first frame fills the stack (as both papers do).
+    TD-MPC renders 84x84 (``render_size=84``) at its own per-domain action repeat (:func:`tdmpc_action_repeat`).
+
+    Rendering needs an OpenGL backend; headless machines use EGL (``MUJOCO_GL=egl``), which is the default set here on
+    Linux when ``MUJOCO_GL`` is unset (it must be set before dm_control is first imported to take effect).
+
+    :param domain: dm_control domain name, e.g. ``"walker"``
+    :param task: dm_control task name, e.g. ``"walk"``
+    :param action_repeat: Simulator steps per agent step (rewards are summed)
+    :param render_size: Height and width of the frames in pixels
+    :param frame_stack: Frames per observation
+    :param camera_id: Camera rendered; None: both papers' choice (2 on quadruped, which follows the body; else 0)
+    :param task_kwargs: Passed to ``dm_control.suite.load`` (e.g. ``{"random": 0}``)
+    :param render_mode: None or ``"rgb_array"`` (``render()`` returns the newest frame, ``(render_size, render_size, 3)``)
+    :return: the wrapped environment
+    """
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"The pixel ids render rgb_array frames; render_mode={render_mode!r} is not supported.")
+    if isinstance(render_size, bool) or not isinstance(render_size, int | np.integer) or render_size < 1:
+        raise ValueError(f"render_size must be an integer >= 1 (pixels), got {render_size!r}.")
+    if sys.platform.startswith("linux"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    camera = DOMAIN_CAMERA_ID.get(domain, 0) if camera_id is None else camera_id
+    render_kwargs = {"height": int(render_size), "width": int(render_size), "camera_id": camera}
+    env = ActionRepeat(_load_suite_task(domain, task, "rgb_array", render_kwargs, task_kwargs), action_repeat)
+    return _float32_actions(PixelObservation(env, frame_stack))
+
+
+def _load_suite_task(
+    domain: str,
+    task: str,
+    render_mode: str | None,
+    render_kwargs: dict[str, Any] | None,
+    task_kwargs: dict[str, Any] | None,
+) -> gym.Env:
+    """:return: shimmy's Gymnasium env of ``dm_control.suite.load(domain, task)``, with a clear error without dm_control"""
     try:
         from dm_control import suite
         from shimmy.dm_control_compatibility import DmControlCompatibilityV0
@@ -69,12 +135,12 @@ def make_dmc_env(
 
     _restore_numpy_in1d()
     dm_env = suite.load(domain_name=domain, task_name=task, task_kwargs=task_kwargs)
-    env: gym.Env = DmControlCompatibilityV0(dm_env, render_mode=render_mode, render_kwargs=render_kwargs)
-    env = ActionRepeat(env, action_repeat)
-    env = gym.wrappers.FlattenObservation(env)
-    assert isinstance(env.observation_space, spaces.Box) and isinstance(env.action_space, spaces.Box)
-    float32_obs_space = spaces.Box(-np.inf, np.inf, shape=env.observation_space.shape, dtype=np.float32)
-    env = gym.wrappers.TransformObservation(env, partial(np.asarray, dtype=np.float32), float32_obs_space)
+    return DmControlCompatibilityV0(dm_env, render_mode=render_mode, render_kwargs=render_kwargs)
+
+
+def _float32_actions(env: gym.Env) -> gym.Env:
+    """A float32 action space (like the Gymnasium MuJoCo tasks; dm_control declares float64)."""
+    assert isinstance(env.action_space, spaces.Box)
     low, high = env.action_space.low, env.action_space.high
     float32_action_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
     return gym.wrappers.TransformAction(env, partial(np.asarray, dtype=np.float64), float32_action_space)

@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
-from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
+from sb3_tdmpc.common.encoders import StateEncoder, TDMPCPixelEncoder, official_tdmpc_shift_pad, random_shift
 from sb3_tdmpc.common.layers import elu_linear
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.policies import PlanningPolicy, PriorAction, check_observation_space, with_fused_step
@@ -37,7 +37,9 @@ class TDMPCPolicy(PlanningPolicy):
     :param planner_config: planner settings (an :class:`MPPIConfig` or its dict; the algorithm sets its own)
     :param planning_horizon: horizon of the next plans (None: ``planner_config.horizon``; set by the schedule)
     :param planning_min_std: std floor of the next plans (None: ``planner_config.min_std``; set by the schedule)
-    :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
+    :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy; official: 32)
+    :param shift_pad: largest random shift in pixels of the images of each update (CnnPolicy; 0: none); None: the
+        official ``int(image size / 21)``, 4 at 84x84
     :param normalize_images: scale uint8 images to [0, 1] (CnnPolicy)
     :param optimizer_class: optimizer of the world model and of the policy
     :param optimizer_kwargs: extra arguments of both optimizers (Adam/AdamW get ``fused=True`` unless ``fused``,
@@ -64,6 +66,7 @@ class TDMPCPolicy(PlanningPolicy):
         planning_horizon: int | None = None,
         planning_min_std: float | None = None,
         num_channels: int = 32,
+        shift_pad: int | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -83,6 +86,7 @@ class TDMPCPolicy(PlanningPolicy):
         self.policy_noise_std = policy_noise_std
         self.policy_noise_clip = policy_noise_clip
         self.num_channels = num_channels
+        self.shift_pad = shift_pad
         self.planner_config = (
             MPPIConfig(**planner_config) if isinstance(planner_config, dict) else planner_config or MPPIConfig()
         )
@@ -118,12 +122,17 @@ class TDMPCPolicy(PlanningPolicy):
             planning_horizon=self.planning_horizon,
             planning_min_std=self.planning_min_std,
             num_channels=self.num_channels,
+            shift_pad=self.shift_pad,
         )
         return data
 
-    def make_encoder(self) -> StateEncoder | PixelEncoder:
+    def make_encoder(self) -> StateEncoder | TDMPCPixelEncoder:
         """The official state encoder's hidden layer, ``Linear(obs, enc_dim) -> ELU`` (dicts of vectors flattened)."""
         return StateEncoder(self.observation_space, self.enc_dim, num_enc_layers=2, block=elu_linear)  # type: ignore[arg-type]
+
+    def augment(self, obs: PyTorchObs) -> PyTorchObs:
+        """The augmentation of the update's preprocessed observations: none for states (see :class:`TDMPCCnnPolicy`)."""
+        return obs
 
     def set_precision(self, precision: str) -> None:
         """
@@ -167,14 +176,28 @@ class TDMPCMultiInputPolicy(TDMPCPolicy):
 
 class TDMPCCnnPolicy(TDMPCPolicy):
     """
-    TD-MPC policy for image observations: the shared pixel encoder (TD-MPC2's conv stack with random-shift
-    augmentation while training), projected linearly to the latent as the official TD-MPC pixel encoder does.
+    TD-MPC policy for image observations, as the official code builds it for ``modality=pixels``: frames stacked by
+    the env (3 in the official code, as the ``dmc/...-pixels-v0`` ids do), the official 4-conv encoder
+    (:class:`~sb3_tdmpc.common.encoders.TDMPCPixelEncoder`) projected linearly to the latent, and random-shift
+    augmentation of every observation of each update (:meth:`augment`); planning sees the images unshifted.
     """
 
     policy_name: ClassVar[str] = "CnnPolicy"
 
-    def make_encoder(self) -> PixelEncoder:
-        return PixelEncoder(self.observation_space, self.num_channels)  # type: ignore[arg-type]
+    def make_encoder(self) -> TDMPCPixelEncoder:
+        return TDMPCPixelEncoder(self.observation_space, self.num_channels)  # type: ignore[arg-type]
+
+    def augment(self, obs: PyTorchObs) -> PyTorchObs:
+        """
+        The official ``RandomShiftsAug``: each image of the update's windows (``(H + 1, B, C, H, W)``, every time step
+        on its own, as the official update shifts ``obs`` and each ``next_obs``) replicate-padded by ``shift_pad``
+        pixels and cropped back at a random offset.
+        """
+        assert isinstance(obs, th.Tensor)
+        pad = official_tdmpc_shift_pad(self.observation_space) if self.shift_pad is None else self.shift_pad  # type: ignore[arg-type]
+        if pad <= 0:
+            return obs
+        return random_shift(obs.reshape(-1, *obs.shape[-3:]), pad).view(obs.shape)
 
 
 MlpPolicy = TDMPCPolicy

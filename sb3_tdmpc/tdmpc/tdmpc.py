@@ -16,6 +16,7 @@ from sb3_tdmpc.common.planner import LinearSchedule, MPPIConfig
 from sb3_tdmpc.common.precision import resolve_precision
 from sb3_tdmpc.common.prioritized import (
     DictPrioritizedSequenceReplayBuffer,
+    PrioritizedImageSequenceReplayBuffer,
     PrioritizedSequenceReplayBuffer,
     importance_weights,
 )
@@ -98,13 +99,15 @@ class TDMPC(TDMPCBase):
         with CUDA graphs by default); False: eager. Adam/AdamW optimizers only
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
     :param replay_buffer_class: sequence replay buffer class; default the prioritized one of the official code
-        (:class:`~sb3_tdmpc.common.prioritized.PrioritizedSequenceReplayBuffer`, or its Dict variant; its ``alpha``
+        (:class:`~sb3_tdmpc.common.prioritized.PrioritizedSequenceReplayBuffer`, its Dict variant, or for
+        channel-first uint8 images :class:`~sb3_tdmpc.common.prioritized.PrioritizedImageSequenceReplayBuffer`, which
+        stores each frame once; their ``alpha``
         0.6 and ``beta`` 0.4 are the official ``per_alpha``/``per_beta``, set through ``replay_buffer_kwargs``). With
         a uniform buffer (``SequenceReplayBuffer``) the losses are unweighted
     :param replay_buffer_kwargs: extra arguments of the replay buffer
     :param optimize_memory_usage: not supported by the sequence replay buffers (must be False); kept for SB3's signature
     :param policy_kwargs: architecture: ``latent_dim`` (50), ``mlp_dim`` (512), ``enc_dim`` (256),
-        ``policy_noise_clip`` (0.3), ``num_channels`` (CnnPolicy), optimizer settings
+        ``policy_noise_clip`` (0.3), ``num_channels`` and ``shift_pad`` (CnnPolicy), optimizer settings
     :param stats_window_size: window size of the rollout logging
     :param tensorboard_log: log location for tensorboard (None: no logging)
     :param verbose: 0 no output, 1 info, 2 debug
@@ -121,6 +124,7 @@ class TDMPC(TDMPCBase):
     policy: TDMPCPolicy
     AUTO_SETTINGS: ClassVar[tuple[str, ...]] = ("learning_starts",)
     default_replay_buffer_classes = (PrioritizedSequenceReplayBuffer, DictPrioritizedSequenceReplayBuffer)
+    default_image_replay_buffer_class = PrioritizedImageSequenceReplayBuffer
 
     def __init__(
         self,
@@ -308,7 +312,8 @@ class TDMPC(TDMPCBase):
         ``target_update_interval`` updates.
         """
         model, target = self.policy.world_model, self.policy.target_world_model
-        obs = self.policy.preprocess(batch.observations, leading_dims=2)
+        # pixels: one random shift per image, the same shifted next observations for the online and target encoders
+        obs = self.policy.augment(self.policy.preprocess(batch.observations, leading_dims=2))
         actions, rewards, terminations = batch.actions.float(), batch.rewards.float(), batch.terminations.float()
         weights = importance_weights(batch)  # (B, 1), None when sampled uniformly
         horizon = actions.shape[0]

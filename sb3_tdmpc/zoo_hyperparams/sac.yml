@@ -91,6 +91,30 @@ dmc/humanoid-walk-v0: &dmc-long-defaults
 dmc/dog-run-v0:
   <<: *dmc-long-defaults
 
+# === DeepMind Control Suite from pixels (sb3_tdmpc.envs: 64x64 RGB, the last 3 frames stacked, action repeat 2) ===
+# Not in the zoo: SB3 SAC defaults with SB3's CnnPolicy, on the same env and budget as tdmpc2.yml. SB3's ReplayBuffer
+# stores each observation and next observation whole (73.7 kB per transition): 100k transitions take 7.4 GB.
+
+dmc/cartpole-swingup-pixels-v0: &dmc-pixels-defaults
+  n_timesteps: 250000
+  policy: 'CnnPolicy'
+  buffer_size: 100000
+
+dmc/reacher-easy-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/cup-catch-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/finger-spin-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/walker-walk-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/cheetah-run-pixels-v0:
+  <<: *dmc-pixels-defaults
+
 # === Meta-World v3 MT1 (sb3_tdmpc.envs: action repeat 2, 100 agent steps, goal observable) ===
 # Not in the zoo: SB3 SAC defaults.
 

@@ -129,6 +129,56 @@ dmc/dog-run-v0:
   learning_rate: !!float 3e-4
   policy_kwargs: "dict(latent_dim=100)"
 
+# === DeepMind Control Suite from pixels (sb3_tdmpc.envs, at the official TD-MPC protocol from pixels) ===
+# cfgs/modality/pixels.yaml: 84x84 RGB frames, the last 3 stacked (env_kwargs render_size: 84; the ids' 3 frames),
+# learning rate 3e-4, batch size 256, the official 4-conv encoder with random-shift augmentation (TDMPC's CnnPolicy),
+# at the action repeat of the domain and the budgets, seed steps and evaluations of the state entries above. The
+# six DMControl-100k tasks the paper reports from pixels. The prioritized replay buffer stores each frame once
+# (PrioritizedImageSequenceReplayBuffer, chosen for uint8 images) and holds the whole run.
+
+dmc/reacher-easy-pixels-v0: &dmc-pixels-repeat-4
+  <<: *dmc-repeat-4
+  policy: 'CnnPolicy'
+  buffer_size: 125000
+  env_kwargs:
+    action_repeat: 4
+    render_size: 84
+  learning_rate: !!float 3e-4
+  batch_size: 256
+
+dmc/cup-catch-pixels-v0:
+  <<: *dmc-pixels-repeat-4
+
+dmc/cheetah-run-pixels-v0:
+  <<: *dmc-pixels-repeat-4
+
+dmc/cartpole-swingup-pixels-v0:
+  <<: *dmc-pixels-repeat-4
+  n_timesteps: 62500
+  buffer_size: 62500
+  env_kwargs:
+    action_repeat: 8
+    render_size: 84
+  eval_freq: 2500
+
+dmc/finger-spin-pixels-v0:
+  <<: *dmc-pixels-repeat-4
+  n_timesteps: 250000
+  buffer_size: 250000
+  env_kwargs:
+    action_repeat: 2
+    render_size: 84
+  eval_freq: 10000
+
+dmc/walker-walk-pixels-v0:
+  <<: *dmc-pixels-repeat-4
+  n_timesteps: 250000
+  buffer_size: 250000
+  env_kwargs:
+    action_repeat: 2
+    render_size: 84
+  eval_freq: 10000
+
 # === Meta-World v3 MT1 (sb3_tdmpc.envs: action repeat 2, 100 agent steps, goal observable) ===
 # The official repository has no Meta-World configuration: the defaults (seed steps: 1000, 10 episodes).
 

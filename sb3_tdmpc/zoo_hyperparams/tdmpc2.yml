@@ -93,6 +93,32 @@ dmc/humanoid-walk-v0: &dmc-long-defaults
 dmc/dog-run-v0:
   <<: *dmc-long-defaults
 
+# === DeepMind Control Suite from pixels (sb3_tdmpc.envs: 64x64 RGB, the last 3 frames stacked, action repeat 2) ===
+# The six DMControl-100k tasks, which both papers report from pixels, at 500k environment steps (the usual visual
+# DMControl budget, and the official TD-MPC code's). The replay buffer stores each frame once
+# (ImageSequenceReplayBuffer, chosen for uint8 images) and holds the whole run: about 3.1 GB.
+
+dmc/cartpole-swingup-pixels-v0: &dmc-pixels-defaults
+  n_timesteps: 250000
+  policy: 'CnnPolicy'
+  episodic: False
+  buffer_size: 250000
+
+dmc/reacher-easy-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/cup-catch-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/finger-spin-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/walker-walk-pixels-v0:
+  <<: *dmc-pixels-defaults
+
+dmc/cheetah-run-pixels-v0:
+  <<: *dmc-pixels-defaults
+
 # === Meta-World v3 MT1 (sb3_tdmpc.envs: action repeat 2, 100 agent steps, goal observable) ===
 
 mw/reach-v3: &mw-defaults
