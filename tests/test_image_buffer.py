@@ -13,12 +13,8 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_tdmpc import TDMPC, TDMPC2
-from sb3_tdmpc.common.buffers import (
-    ImageSequenceReplayBuffer,
-    SequenceReplayBuffer,
-    image_sequence_buffer_nbytes,
-    sequence_buffer_nbytes,
-)
+from sb3_tdmpc.common.buffers import SequenceReplayBuffer, sequence_buffer_nbytes
+from sb3_tdmpc.common.image_buffers import ImageSequenceReplayBuffer, image_sequence_buffer_nbytes
 from sb3_tdmpc.common.prioritized import PrioritizedImageSequenceReplayBuffer, PrioritizedSequenceReplayBuffer
 from sb3_tdmpc.envs.wrappers import PixelObservation
 from tests.conftest import ImageObsEnv, small_kwargs, small_tdmpc_kwargs

@@ -24,12 +24,11 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_tdmpc.common.buffers import (
     DictSequenceReplayBuffer,
-    ImageSequenceReplayBuffer,
     SequenceReplayBuffer,
     available_memory_bytes,
-    image_sequence_buffer_nbytes,
     sequence_buffer_nbytes,
 )
+from sb3_tdmpc.common.image_buffers import ImageSequenceReplayBuffer, image_sequence_buffer_nbytes
 from sb3_tdmpc.common.graphs import WholeGraphs, compile_options, graph_optimizer_step
 from sb3_tdmpc.common.her import HerSequenceReplayBuffer
 from sb3_tdmpc.common.interrupts import interrupts_deferred

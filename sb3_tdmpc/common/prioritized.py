@@ -18,7 +18,8 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, ImageSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
+from sb3_tdmpc.common.image_buffers import ImageSequenceReplayBuffer
 
 
 class PrioritizedSequenceReplayBufferSamples(NamedTuple):
@@ -226,7 +227,7 @@ class PrioritizedSequenceReplayBuffer(_PrioritizedWindowMixin, SequenceReplayBuf
 
 class PrioritizedImageSequenceReplayBuffer(_PrioritizedWindowMixin, ImageSequenceReplayBuffer):
     """
-    :class:`~sb3_tdmpc.common.buffers.ImageSequenceReplayBuffer` (each frame of stacked image observations stored
+    :class:`~sb3_tdmpc.common.image_buffers.ImageSequenceReplayBuffer` (each frame of stacked image observations stored
     once) with prioritized replay of its windows, TD-MPC's default for image observations: the arguments of
     ``ImageSequenceReplayBuffer`` (``frame_stack`` included), and ``alpha`` and ``beta`` as
     :class:`PrioritizedSequenceReplayBuffer`.

@@ -122,7 +122,7 @@ class TDMPC2(TDMPCBase):
     :param action_noise: extra exploration noise added to the planned actions (None: only the planner's)
     :param replay_buffer_class: sequence replay buffer class (default chosen from the observation space:
         ``SequenceReplayBuffer``, ``DictSequenceReplayBuffer``, or for channel-first uint8 images
-        :class:`~sb3_tdmpc.common.buffers.ImageSequenceReplayBuffer`, which stores each frame once); with
+        :class:`~sb3_tdmpc.common.image_buffers.ImageSequenceReplayBuffer`, which stores each frame once); with
         :class:`~sb3_tdmpc.common.prioritized.PrioritizedSequenceReplayBuffer` (or its Dict variant) the world-model
         losses are importance-weighted and the windows' priorities are their value errors (see :meth:`_update`)
     :param replay_buffer_kwargs: extra arguments of the replay buffer
