@@ -449,7 +449,7 @@ class Soak:
         return points
 
     def save_state(self, folder: Path, step: int | None) -> str:
-        """What a kill aimed at the checkpoint of ``step`` left of it: both files, the model only, or neither."""
+        """What a kill timed to hit the checkpoint of ``step`` left of it: both files, the model only, or neither."""
         model, buffer = folder / f"rl_model_{step}_steps.zip", folder / f"rl_model_replay_buffer_{step}_steps.pkl"
         return "complete" if model.is_file() and buffer.is_file() else "model only" if model.is_file() else "none"
 
@@ -548,7 +548,7 @@ def markdown(args: argparse.Namespace, reference: dict[str, Any], chain: dict[st
     rows = [
         ("kills", "0", f"{chain['kills']} ({kills})"),
         (
-            "kills aimed at a checkpoint's save / saves cut short",
+            "kills timed to hit a checkpoint's save / saves cut short",
             "",
             f"{chain['kills_aimed_at_saves']} / {chain['saves_cut_by_a_kill']}",
         ),

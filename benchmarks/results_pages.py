@@ -528,7 +528,7 @@ def fault_soak_page(name: str, result: Json) -> list[str]:
     rows = [
         ["kills", "0", f"{chain['kills']} ({kills})"],
         [
-            "kills aimed at a checkpoint's save / saves cut short",
+            "kills timed to hit a checkpoint's save / saves cut short",
             "",
             f"{chain['kills_aimed_at_saves']} / {chain['saves_cut_by_a_kill']}",
         ],
@@ -562,7 +562,7 @@ def fault_soak_page(name: str, result: Json) -> list[str]:
     intro = (
         f"{settings['algo']} on {settings['env']}, {settings['steps']:,} env steps, a checkpoint every "
         f"{settings['save_freq']:,} steps; kills at a {settings['moment']} random step (mean {settings['mean_steps']} "
-        f"steps after a run's start), {settings['aim_at_saves']:.0%} of them aimed at a checkpoint's save. "
+        f"steps after a run's start), {settings['aim_at_saves']:.0%} of them timed to hit a checkpoint's save. "
         f"{'Passed' if result['passed'] else 'Failed'}: {verdict}."
     )
     return [

@@ -4,6 +4,7 @@ pytest-xdist (``-n auto``), the cores shared among the workers and the longest t
 """
 
 import os
+import signal
 
 import gymnasium as gym
 import numpy as np
@@ -119,6 +120,20 @@ class DictObsEnv(gym.Env):
         self.steps += 1
         reward = -float(np.linalg.norm(self.position - self.goal))
         return self._obs(), reward, False, self.steps >= self.max_steps, {}
+
+
+@pytest.fixture(autouse=True)
+def ctrl_c_raises_keyboard_interrupt():
+    """
+    Ctrl-C (SIGINT) raises KeyboardInterrupt in every test, as in an interactive run, also where the suite was started
+    in the background (``nohup ... &``), where Python inherits SIGINT ignored and installs no handler.
+    """
+    inherited = signal.getsignal(signal.SIGINT)
+    if inherited is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    if inherited is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @pytest.fixture
