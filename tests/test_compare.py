@@ -7,7 +7,15 @@ import numpy as np
 import pytest
 import yaml
 
-from sb3_tdmpc.compare import PAPER_RESULTS_DEFAULT, Curves, confidence_band, draw_curves, format_cell, main
+from sb3_tdmpc.compare import (
+    PAPER_RESULTS_DEFAULT,
+    Curves,
+    confidence_band,
+    draw_curves,
+    format_cell,
+    load_paper_curves,
+    main,
+)
 
 ENV_ID = "Pendulum-v1"
 
@@ -336,3 +344,18 @@ def test_plot_only_counts_a_continued_run_once(tmp_path: Path):
     runs = [line for line in read_results(tmp_path / "out").splitlines() if line.startswith("- sac ")]
     assert len(runs) == 2
     assert any(f"{ENV_ID}_2`" in line for line in runs) and any(f"{ENV_ID}_3`" in line for line in runs)
+
+
+def test_pixel_ids_get_the_published_pixel_curves():
+    from sb3_tdmpc.envs import paper_task_name, pixel_env_ids
+
+    folder = PAPER_RESULTS_DEFAULT
+    pixel_files = sorted(path.name for path in (folder / "tdmpc2").glob("*-pixels.csv"))
+    assert len(pixel_files) == 12
+    ids_with_curves = [env_id for env_id in pixel_env_ids() if f"{paper_task_name(env_id)}.csv" in pixel_files]
+    assert len(ids_with_curves) == 12  # every published pixel task is a registered pixel id
+    curves = load_paper_curves(folder, "tdmpc2", paper_task_name("dmc/walker-walk-pixels-v0"), "reward")
+    assert curves is not None and curves.scores.shape[0] == 3 and curves.timesteps[-1] == 2_000_000
+    assert curves.scores[:, 0].max() < 100 < 900 < curves.scores[:, -1].min()  # from a random start to near 1000
+    states = load_paper_curves(folder, "tdmpc2", paper_task_name("dmc/walker-walk-v0"), "reward")
+    assert not np.array_equal(states.scores[:, 1], curves.scores[:, 1])  # the pixel file, not the state one

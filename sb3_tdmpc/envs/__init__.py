@@ -160,7 +160,7 @@ def paper_task_name(env_id: str) -> str | None:
 
     :param env_id: a Gymnasium id, e.g. ``"dmc/walker-walk-v0"`` or ``"mw/reach-v3"``
     :return: ``"walker-walk"``, ``"mw-reach"``, or None when the id is not one of ours; a pixel id keeps its suffix
-        (``"walker-walk-pixels"``: the published results are from states)
+        (``"walker-walk-pixels"``: TD-MPC2's published pixel curves are ``tdmpc2/<task>-pixels.csv``)
     """
     match = re.fullmatch(r"(dmc|mw)/(.+)-v\d+", env_id)
     if match is None:
