@@ -236,6 +236,8 @@ class TDMPCExperimentManager(ExperimentManager):
         """The zoo's progress bar, checkpoints (with the replay buffer when asked) and evaluation (see the class)."""
         if self.show_progress:
             self.callbacks.append(ProgressBarCallback())
+        # the evaluation before the checkpoint: a checkpoint at an evaluation step holds the evaluation it owes
+        self._create_evaluation_callback()
         if self.save_freq > 0:
             self.save_freq = max(self.save_freq // self.n_envs, 1)
             checkpoint = WholeCheckpointCallback(
@@ -247,6 +249,9 @@ class TDMPCExperimentManager(ExperimentManager):
                 verbose=1,
             )
             self.callbacks.append(checkpoint)
+
+    def _create_evaluation_callback(self) -> None:
+        """The evaluation callback (see the class), continuing the record of the run it continues."""
         if self.eval_freq > 0 and not self.optimize_hyperparameters:
             self.eval_freq = max(self.eval_freq // self.n_envs, 1)
             if self.verbose > 0:

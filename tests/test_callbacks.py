@@ -92,6 +92,65 @@ def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class):
     assert recorder.updates == ([200, 400, 400] if callback_class is EvalAfterUpdatesCallback else [0, 0, 200])
 
 
+class StoppedInTheBurst(TDMPC2):
+    """Gets a Ctrl-C after 100 updates of its seed-phase burst (once)."""
+
+    stopped = False
+
+    def _gradient_step(self, batch_size):
+        if self.seed_updates_completed == 100 and not self.stopped:
+            self.stopped = True
+            raise KeyboardInterrupt
+        return super()._gradient_step(batch_size)
+
+
+class StopAt(BaseCallback):
+    """Raises KeyboardInterrupt (a Ctrl-C) at an env step of the model."""
+
+    def __init__(self, step: int):
+        super().__init__()
+        self.step = step
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps == self.step:
+            raise KeyboardInterrupt
+        return True
+
+
+@pytest.mark.parametrize("stopped", ["mid-episode", "in-the-burst"])
+def test_an_evaluation_owed_when_training_stopped_runs_when_it_continues(tmp_path, stopped):
+    # As test_evaluation_after_the_updates_of_its_step, stopped at step 300 (the evaluation due at 200 waits for the
+    # updates of the episode ending at 400) or in the burst at step 400 (the evaluations due at 200 and 400 wait).
+    kwargs = small_kwargs(learning_starts=200, train_freq=(1, "episode"), gradient_steps=-1)
+    model = StoppedInTheBurst("MlpPolicy", "Pendulum-v1", **kwargs)
+    evaluation = EvalAfterUpdatesCallback(model.get_env(), eval_freq=200, n_eval_episodes=1, log_path=str(tmp_path))
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(600, callback=[evaluation, StopAt(300 if stopped == "mid-episode" else -1)])
+    assert not (tmp_path / "evaluations.npz").exists()
+    owed = [[200, 200, 0]] + ([[400, 400, 0]] if stopped == "in-the-burst" else [])
+    assert model.owed_evaluations == owed and model._n_updates == (0 if stopped == "mid-episode" else 100)
+    model.save(tmp_path / "stopped")
+    model.save_replay_buffer(tmp_path / "stopped_buffer")
+
+    continued = TDMPC2.load(tmp_path / "stopped", env=model.get_env())
+    continued.load_replay_buffer(tmp_path / "stopped_buffer")
+    assert continued.owed_evaluations == owed
+    recorder = UpdatesAtEvaluation()
+    evaluation = EvalAfterUpdatesCallback(
+        continued.get_env(), eval_freq=200, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=recorder
+    )
+    continued.learn(600 - continued.num_timesteps, callback=evaluation, reset_num_timesteps=False)
+    with np.load(tmp_path / "evaluations.npz") as log:
+        np.testing.assert_array_equal(log["timesteps"], [200, 400, 600])
+    assert continued.owed_evaluations == []
+    if stopped == "in-the-burst":
+        assert recorder.updates == [200, 400, 400]  # as if never stopped: 200 right after the rest of the burst
+    else:
+        # the burst runs before the model acts again (the seed phase is over), 200 then at once; the episode under way
+        # at 300 restarts (300-500): 400 after its updates; SB3 collects the episode under way at 600 to its end (700)
+        assert recorder.updates == [200, 400, 600] and continued.num_timesteps == 700
+
+
 @pytest.mark.parametrize("train_freq, stopped_at", [(1, 60), ((1, "episode"), 201)])
 def test_evaluation_after_updates_can_stop_training(train_freq, stopped_at):
     model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(train_freq=train_freq))

@@ -333,6 +333,25 @@ def test_train_and_continue_with_replay_buffer(tmp_path: Path, algo: str):
     assert model.load(continued / "Pendulum-v1.zip").num_timesteps == 300
 
 
+def test_a_checkpoint_keeps_the_evaluation_it_owes(tmp_path: Path):
+    # Updates after each Pendulum episode (200 steps): the evaluation due at step 200 runs after the burst at 400, so
+    # the checkpoint at 200 holds it as owed; a run killed after that checkpoint (no evaluations.npz) runs it when
+    # continued from the checkpoint.
+    params = [value for value in TDMPC_TINY if not value.startswith("learning_starts")]
+    params += ["learning_starts:200", "train_freq:[1, 'episode']", "gradient_steps:-1"]
+    common = ["--algo", "tdmpc", "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "200", "--eval-episodes", "1"]
+    train(*common, *params, "-n", "300", "--save-freq", "200", "--save-replay-buffer", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc" / "Pendulum-v1_1"
+    assert sb3_tdmpc.TDMPC.load(run / "rl_model_200_steps.zip").owed_evaluations == [[200, 200, 0]]
+    (run / "evaluations.npz").unlink()
+    result = train(*common, "-n", "200", "-i", str(run / "rl_model_200_steps.zip"), cwd=tmp_path)
+    assert "Loading replay buffer rl_model_replay_buffer_200_steps.pkl" in result.stdout
+    continued = tmp_path / "logs" / "tdmpc" / "Pendulum-v1_2"
+    with np.load(continued / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [200, 400]
+    assert sb3_tdmpc.TDMPC.load(continued / "Pendulum-v1.zip").owed_evaluations == []
+
+
 def test_continuing_from_a_checkpoint_loads_its_replay_buffer(tmp_path: Path):
     common = ["--algo", "tdmpc2", "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "-1", *TDMPC2_TINY]
     train(*common, "-n", "120", "--save-freq", "60", "--save-replay-buffer", cwd=tmp_path)

@@ -433,6 +433,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             self.replay_buffer.truncate_last_episodes()
             self._warm_start_mean = None
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        self.updates_before_learn = self._n_updates  # what an evaluation owed by an earlier stop waits for (callbacks)
         if self._seed_burst_unfinished():
             # A burst that was interrupted (and saved) ends before the model acts again, as it would have uninterrupted.
             self.train(gradient_steps=0, batch_size=self.batch_size)
@@ -808,7 +809,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         excluded = ["_warm_start_mean", "_last_planner_stats", "_plan_times_ms", "_progress_bar_callback", "whole_graphs"]
-        excluded += ["_graph_metric_names", "_pending_priorities"]
+        excluded += ["_graph_metric_names", "_pending_priorities", "updates_before_learn"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -16,6 +16,11 @@ from sb3_tdmpc.common.interrupts import interrupts_deferred
 from sb3_tdmpc.envs import paper_task_name
 
 
+# the model's attribute (saved with it) that holds the evaluations due but not run yet: (vec env steps, num_timesteps,
+# updates) at the step each was due
+OWED_EVALUATIONS = "owed_evaluations"
+
+
 def short_task_name(task: str) -> str:
     """:return: the paper's name of a task id (``dmc/walker-walk-v0`` -> ``walker-walk``), else the id itself"""
     return paper_task_name(task) or task
@@ -48,8 +53,11 @@ class EvalAfterUpdatesCallback(EvalCallback):
 
     Either way an evaluation is recorded (``evaluations.npz``, the log, the printout) at the step at which it was due,
     as the official code labels its evaluations, and a model that goes on learning (``learn(reset_num_timesteps=False)``)
-    keeps its schedule. When a late evaluation asks to stop training (``callback_after_eval``, ``callback_on_new_best``),
-    training stops at the next env step. Same arguments as ``EvalCallback``.
+    keeps its schedule. An evaluation that is due but waits for its updates is also kept in the model
+    (``model.owed_evaluations``, saved with it), so a run stopped in between (a Ctrl-C, SIGTERM, a checkpoint it
+    continues from) still runs it when it continues, after the next updates (at once where the continued model finishes
+    an interrupted seed-phase burst first). When a late evaluation asks to stop training (``callback_after_eval``,
+    ``callback_on_new_best``), training stops at the next env step. Same arguments as ``EvalCallback``.
     """
 
     def __init__(self, *args: Any, **kwargs: Any):
@@ -83,6 +91,22 @@ class EvalAfterUpdatesCallback(EvalCallback):
         kept = sum(step <= self.model.num_timesteps for step in self.evaluations_timesteps)
         for record in self._records():
             del record[kept:]
+        # The evaluations an earlier run of the model owed when it stopped, not recorded since and not past its step: each
+        # waits for an update after the stop (the updates of the episode under way at its step were not all made), one
+        # that finished an interrupted seed-phase burst before this call's first step included.
+        last = self.evaluations_timesteps[-1] if self.evaluations_timesteps else -1
+        stopped_at = getattr(self.model, "updates_before_learn", self.model._n_updates)
+        owed = set()
+        for entry in getattr(self.model, OWED_EVALUATIONS, None) or []:
+            model_calls, num_timesteps, updates = (int(value) for value in entry)
+            if last < num_timesteps <= self.model.num_timesteps:
+                owed.add((model_calls, num_timesteps, max(updates, stopped_at)))
+        self._pending = sorted(owed | set(self._pending))
+        self._store_pending()
+
+    def _store_pending(self) -> None:
+        """Keep the evaluations due but not run yet in the model, which saves them (see the class)."""
+        setattr(self.model, OWED_EVALUATIONS, [list(entry) for entry in self._pending])
 
     def _records(self) -> list[list]:
         """:return: the lists that hold one entry per evaluation"""
@@ -101,20 +125,26 @@ class EvalAfterUpdatesCallback(EvalCallback):
             if not self._updates_after_episodes():
                 return self._evaluate_as_due((model_calls, self.num_timesteps)) and continue_training
             self._pending.append((model_calls, self.num_timesteps, self.model._n_updates))
+            self._store_pending()
         return continue_training
 
     def _on_rollout_start(self) -> None:
         # the evaluations whose episode has been updated on: the model trained after their step
         while self._pending and self.num_timesteps > self._pending[0][1] and self.model._n_updates > self._pending[0][2]:
-            model_calls, num_timesteps, _ = self._pending.pop(0)
-            if not self._evaluate_as_due((model_calls, num_timesteps)):
+            model_calls, num_timesteps, _ = self._pending[0]
+            continue_training = self._evaluate_as_due((model_calls, num_timesteps))
+            self._pending.pop(0)  # once it ran: a stop during the evaluation leaves it owed
+            if not continue_training:
                 self._continue_training = False
                 self._pending.clear()  # training stops: no evaluation after the one that stopped it
+            self._store_pending()
 
     def _on_training_end(self) -> None:
         while self._pending:
-            model_calls, num_timesteps, _ = self._pending.pop(0)
+            model_calls, num_timesteps, _ = self._pending[0]
             self._evaluate_as_due((model_calls, num_timesteps))
+            self._pending.pop(0)
+            self._store_pending()
 
     def _evaluate_as_due(self, due_at: tuple[int, int]) -> bool:
         """
