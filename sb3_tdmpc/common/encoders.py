@@ -4,10 +4,13 @@ from collections.abc import Callable
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import get_flattened_obs_dim
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim, is_image_space
 from torch import nn
 
 from sb3_tdmpc.common.layers import Conv2d, normed_linear
+
+# The smallest height and width that the conv stacks of both algorithms map to at least one feature.
+MIN_IMAGE_SIZE = 39
 
 
 class FlattenDict(nn.Module):
@@ -103,9 +106,10 @@ class PixelEncoder(nn.Module):
     def __init__(self, observation_space: spaces.Box, num_channels: int = 32, shift_pad: int = 3):
         super().__init__()
         in_channels, height, width = observation_space.shape
-        if min(height, width) < 39:
+        if min(height, width) < MIN_IMAGE_SIZE:
             raise ValueError(
-                f"'CnnPolicy' needs images of at least 39x39 pixels for its conv stack, got {height}x{width} "
+                f"'CnnPolicy' needs images of at least {MIN_IMAGE_SIZE}x{MIN_IMAGE_SIZE} pixels for its conv stack, got "
+                f"{height}x{width} "
                 "(TD-MPC2 uses 64x64): resize the observations, e.g. with gymnasium.wrappers.ResizeObservation."
             )
         self.shift_pad = shift_pad
@@ -151,9 +155,10 @@ class TDMPCPixelEncoder(nn.Module):
     def __init__(self, observation_space: spaces.Box, num_channels: int = 32):
         super().__init__()
         in_channels, height, width = observation_space.shape
-        if min(height, width) < 39:
+        if min(height, width) < MIN_IMAGE_SIZE:
             raise ValueError(
-                f"TDMPC 'CnnPolicy' needs images of at least 39x39 pixels for its conv stack, got {height}x{width} "
+                f"TDMPC 'CnnPolicy' needs images of at least {MIN_IMAGE_SIZE}x{MIN_IMAGE_SIZE} pixels for its conv stack, got "
+                f"{height}x{width} "
                 "(TD-MPC uses 84x84): render larger frames (render_size=84 for the dmc/...-pixels-v0 ids)."
             )
         self.convs = nn.Sequential(
@@ -174,3 +179,58 @@ class TDMPCPixelEncoder(nn.Module):
         """:param images: (..., C, H, W) images already scaled to [0, 1] by SB3's preprocessing"""
         leading_shape = images.shape[:-3]
         return self.convs(images.reshape(-1, *images.shape[-3:])).view(*leading_shape, -1)
+
+
+def image_keys(observation_space: spaces.Dict) -> list[str]:
+    """:return: the entries of a Dict observation space that are images (uint8 Box of 3 dimensions in [0, 255]), sorted"""
+    return sorted(key for key, space in observation_space.spaces.items() if is_image_space(space, check_channels=False))
+
+
+class CombinedEncoder(nn.Module):
+    """
+    The encoder body of ``MultiInputPolicy`` for Dict observations that mix images and vectors, as SB3's
+    ``CombinedExtractor``: one conv body per image entry (the algorithm's ``CnnPolicy`` stack; an image smaller than
+    ``MIN_IMAGE_SIZE`` pixels in height or width is zero-padded at its borders up to that size), one body for all other
+    entries together, the features concatenated (image entries in sorted key order, then the others). The world model
+    adds its output layer.
+
+    :param observation_space: Dict observation space with at least one channel-first image entry
+    :param image_encoder: builds the conv body (with ``out_dim``) of one channel-first image Box
+    :param vector_encoder: builds the body (with ``out_dim``) of a Dict space of the non-image entries
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        image_encoder: Callable[[spaces.Box], nn.Module],
+        vector_encoder: Callable[[spaces.Dict], nn.Module],
+    ):
+        super().__init__()
+        self.image_keys = image_keys(observation_space)
+        if not self.image_keys:
+            raise ValueError(f"CombinedEncoder needs an image entry, {observation_space} has none.")
+        self.padding: dict[str, tuple[int, int, int, int]] = {}
+        self.images = nn.ModuleDict()
+        for key in self.image_keys:
+            space = observation_space[key]
+            channels, height, width = space.shape  # type: ignore[misc]
+            pad_h, pad_w = max(MIN_IMAGE_SIZE - height, 0), max(MIN_IMAGE_SIZE - width, 0)
+            self.padding[key] = (pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2)
+            padded = spaces.Box(0, 255, (channels, height + pad_h, width + pad_w), dtype=space.dtype)  # type: ignore[arg-type]
+            self.images[key] = image_encoder(padded)
+        others = {key: space for key, space in observation_space.spaces.items() if key not in self.image_keys}
+        self.vectors = vector_encoder(spaces.Dict(others)) if others else None
+        self.out_dim = sum(int(encoder.out_dim) for encoder in self.images.values())
+        self.out_dim += 0 if self.vectors is None else int(self.vectors.out_dim)
+
+    def forward(self, obs: dict[str, th.Tensor]) -> th.Tensor:
+        """:param obs: preprocessed entries (images scaled to [0, 1]) with the same leading dimensions"""
+        features = []
+        for key in self.image_keys:
+            image = obs[key]
+            if any(self.padding[key]):
+                image = th.nn.functional.pad(image, self.padding[key])
+            features.append(self.images[key](image))
+        if self.vectors is not None:
+            features.append(self.vectors({key: value for key, value in obs.items() if key not in self.image_keys}))
+        return th.cat(features, dim=-1)

@@ -49,10 +49,11 @@ def check_observation_space(observation_space: spaces.Space, policy_name: str, a
                 "'MlpPolicy'."
             )
         for key, space in observation_space.spaces.items():
-            if not isinstance(space, VECTOR_SPACES) or is_image_space(space, check_channels=False):
+            if not isinstance(space, VECTOR_SPACES):
                 raise ValueError(
-                    f"{algorithm_name} 'MultiInputPolicy' supports Dict observations of non-image Box, Discrete, "
-                    f"MultiDiscrete or MultiBinary entries; entry {key!r} is {space}."
+                    f"{algorithm_name} 'MultiInputPolicy' supports Dict observations of images (uint8 Box (C, H, W) or "
+                    f"(H, W, C) in [0, 255]) and Box, Discrete, MultiDiscrete or MultiBinary entries; entry {key!r} is "
+                    f"{space}."
                 )
         return
     if isinstance(observation_space, spaces.Dict):

@@ -7,9 +7,17 @@ from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
-from sb3_tdmpc.common.encoders import StateEncoder, TDMPCPixelEncoder, official_tdmpc_shift_pad, random_shift
+from sb3_tdmpc.common.encoders import (
+    CombinedEncoder,
+    StateEncoder,
+    TDMPCPixelEncoder,
+    image_keys,
+    official_tdmpc_shift_pad,
+    random_shift,
+)
 from sb3_tdmpc.common.layers import elu_linear
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.policies import PlanningPolicy, PriorAction, check_observation_space, with_fused_step
@@ -169,9 +177,30 @@ class TDMPCPolicy(PlanningPolicy):
 
 
 class TDMPCMultiInputPolicy(TDMPCPolicy):
-    """TD-MPC policy for Dict observations of vectors (flattened and concatenated in sorted key order)."""
+    """
+    TD-MPC policy for Dict observations: the vector entries flattened and concatenated in sorted key order into the
+    state encoder; with image entries (e.g. goal envs with camera images), each image through its own official TD-MPC
+    conv body (:class:`~sb3_tdmpc.common.encoders.TDMPCPixelEncoder`) beside the state encoder of the other entries
+    (:class:`~sb3_tdmpc.common.encoders.CombinedEncoder`), and each image of an update randomly shifted as by
+    :class:`TDMPCCnnPolicy`.
+    """
 
     policy_name: ClassVar[str] = "MultiInputPolicy"
+
+    def make_encoder(self) -> StateEncoder | CombinedEncoder:  # type: ignore[override]
+        if not image_keys(self.observation_space):  # type: ignore[arg-type]
+            return super().make_encoder()  # type: ignore[return-value]
+        return CombinedEncoder(
+            self.observation_space,  # type: ignore[arg-type]
+            lambda image: TDMPCPixelEncoder(image, self.num_channels),
+            lambda vectors: StateEncoder(vectors, self.enc_dim, num_enc_layers=2, block=elu_linear),
+        )
+
+    def augment(self, obs: PyTorchObs) -> PyTorchObs:
+        """The random shift of :meth:`TDMPCCnnPolicy.augment` on each image entry; the other entries as they are."""
+        if not isinstance(obs, dict):
+            return obs
+        return {key: shift_images(value, self.observation_space[key], self.shift_pad) for key, value in obs.items()}  # type: ignore[index]
 
 
 class TDMPCCnnPolicy(TDMPCPolicy):
@@ -194,10 +223,24 @@ class TDMPCCnnPolicy(TDMPCPolicy):
         pixels and cropped back at a random offset.
         """
         assert isinstance(obs, th.Tensor)
-        pad = official_tdmpc_shift_pad(self.observation_space) if self.shift_pad is None else self.shift_pad  # type: ignore[arg-type]
-        if pad <= 0:
-            return obs
-        return random_shift(obs.reshape(-1, *obs.shape[-3:]), pad).view(obs.shape)
+        return shift_images(obs, self.observation_space, self.shift_pad)  # type: ignore[arg-type]
+
+
+def shift_images(obs: th.Tensor, space: spaces.Space, shift_pad: int | None) -> th.Tensor:
+    """
+    The official TD-MPC ``RandomShiftsAug`` of preprocessed image observations, each image on its own.
+
+    :param obs: (..., C, H, W) images of ``space``; returned as they are when ``space`` is no image space
+    :param space: their observation space
+    :param shift_pad: largest shift in pixels (0: none); None: the official ``int(image size / 21)``
+    :return: the shifted images, same shape
+    """
+    if not is_image_space(space, check_channels=False):
+        return obs
+    pad = official_tdmpc_shift_pad(space) if shift_pad is None else shift_pad  # type: ignore[arg-type]
+    if pad <= 0:
+        return obs
+    return random_shift(obs.reshape(-1, *obs.shape[-3:]), pad).view(obs.shape)
 
 
 MlpPolicy = TDMPCPolicy

@@ -10,7 +10,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
-from sb3_tdmpc.common.encoders import PixelEncoder, StateEncoder
+from sb3_tdmpc.common.encoders import CombinedEncoder, PixelEncoder, StateEncoder, image_keys
 from sb3_tdmpc.common.layers import set_matmul_dtype
 from sb3_tdmpc.common.planner import MPPIConfig
 from sb3_tdmpc.common.policies import (
@@ -422,9 +422,24 @@ class TDMPC2Policy(PlanningPolicy):
 
 
 class TDMPC2MultiInputPolicy(TDMPC2Policy):
-    """TD-MPC2 policy for Dict observations of vectors (flattened and concatenated in sorted key order)."""
+    """
+    TD-MPC2 policy for Dict observations: the vector entries flattened and concatenated in sorted key order into the
+    state encoder; with image entries (e.g. goal envs with camera images), each image through its own TD-MPC2 conv
+    body (:class:`~sb3_tdmpc.common.encoders.PixelEncoder`, random shift in updates) beside the state encoder of the
+    other entries (:class:`~sb3_tdmpc.common.encoders.CombinedEncoder`).
+    """
 
     policy_name: ClassVar[str] = "MultiInputPolicy"
+
+    def make_encoder(self) -> StateEncoder | CombinedEncoder:  # type: ignore[override]
+        space = self.observation_space
+        if self.multitask or not image_keys(space):  # type: ignore[arg-type]
+            return super().make_encoder()  # type: ignore[return-value]
+        return CombinedEncoder(
+            space,  # type: ignore[arg-type]
+            lambda image: PixelEncoder(image, self.num_channels),
+            lambda vectors: StateEncoder(vectors, self.enc_dim, self.num_enc_layers),
+        )
 
 
 class TDMPC2CnnPolicy(TDMPC2Policy):
