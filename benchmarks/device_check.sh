@@ -10,24 +10,31 @@
 #   4. the TD-MPC2 replication (benchmarks/replication.py: dmc/reacher-easy-v0, cup-catch, walker-walk, 3 seeds each,
 #      100k steps, all 9 runs side by side) for as long as its time limit allows: the steps and eval return each run
 #      reached (its log folder, $OUT/replication, can be reported later with replication.py --plot-only);
+#   5. with --pixels only (its own call, 540 s): TDMPC2 beside SAC from pixels on dmc/cartpole-swingup-pixels-v0 with
+#      the same compare command, 100k environment steps (50k agent steps at action repeat 2) against TD-MPC2's published
+#      pixel curve, for as long as its time limit allows: the steps, env steps/s and eval return each run reached
+#      (its log folder, $OUT/pixels, can be reported later with compare --plot-only);
 # then a summary table. Everything is written under $OUT (the device tool's output folder) or
 # benchmarks/results/device_check/. Each step has a time limit, so the script ends in time even if a step is slow.
 #
 #   bash benchmarks/device_check.sh                          # on a machine with a GPU
 #   bash benchmarks/device_check.sh --device cpu --quick     # dry run of every step on a CPU (tests/test_benchmarks.py)
 #   bash benchmarks/device_check.sh --replication tdmpc      # only step 4, for TD-MPC (or tdmpc2), with 540 s for it
+#   bash benchmarks/device_check.sh --pixels                 # only step 5, with 540 s for it
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
 device=cuda
 quick=0
 only_replication=""
+only_pixels=0
 while [[ $# -gt 0 ]]; do
   case "$1" in
     --device) device="$2"; shift 2 ;;
     --quick) quick=1; shift ;;
     --replication) only_replication="$2"; shift 2 ;;
-    *) echo "unknown argument $1 (use --device cuda|cpu, --quick, --replication tdmpc|tdmpc2)"; exit 2 ;;
+    --pixels) only_pixels=1; shift ;;
+    *) echo "unknown argument $1 (use --device cuda|cpu, --quick, --replication tdmpc|tdmpc2, --pixels)"; exit 2 ;;
   esac
 done
 replication_algo=${only_replication:-tdmpc2}
@@ -42,19 +49,28 @@ if [[ $quick == 1 ]]; then
   train_params=(learning_starts:100 "policy_kwargs:dict(model_size=1)" num_samples:32 num_elites:8 num_pi_trajs:4 iterations:2 batch_size:32)
   replication_args=(--tasks reacher-easy --seeds 1 --steps 200 --eval-freq 100 --eval-episodes 1 --jobs 1
     --algo-args "$replication_algo" "-params ${train_params[*]} buffer_size:1000")
-  limits=(120 240 0 240 240 150)  # tests, speed, compile (skipped: minutes on a CPU), training, replication, first run
+  limits=(120 240 0 240 240 150 240)  # tests, speed, compile (skipped: minutes on a CPU), training, replication, first run, pixels
   compile_sizes=(1)
   first_run_extra=(-n 150 -params "${train_params[@]}")
+  pixel_args=(-n 40 --eval-freq 40 --eval-episodes 1
+    --algo-args tdmpc2 "-params learning_starts:20 policy_kwargs:dict(model_size=1,num_channels=8) num_samples:16 num_elites:4 num_pi_trajs:2 iterations:1 horizon:2 batch_size:4 buffer_size:500"
+    --algo-args sac "-params learning_starts:20 batch_size:4 buffer_size:500")
+  pixel_train_args="--env-kwargs task_kwargs:dict(time_limit=0.4)"  # episodes of 40 env steps (20 agent steps)
 else
   sizes=(1 5); repeats=5; learn_steps=20; train_steps=20000; eval_freq=5000; eval_episodes=3
   train_params=()
   replication_args=(--seeds 3 --jobs 9)
-  limits=(60 80 180 90 120 40)  # 570 s in all: within one 10-minute call of the device tool
+  limits=(60 80 180 90 120 40 0)  # 570 s in all: within one 10-minute call of the device tool
   compile_sizes=(1 5 48)
   first_run_extra=()
+  pixel_args=(-n 50000 --eval-freq 5000 --eval-episodes 3)  # 100k env steps, an evaluation every 10k
+  pixel_train_args=""
 fi
 if [[ -n $only_replication ]]; then
-  limits=(0 0 0 0 540 0)
+  limits=(0 0 0 0 540 0 0)
+fi
+if [[ $only_pixels == 1 ]]; then
+  limits=(0 0 0 0 0 0 $([[ $quick == 1 ]] && echo 300 || echo 540))
 fi
 
 tests_status=skipped; train_status=skipped; train_seconds=1; first_run_status=skipped; first_run_seconds=1
@@ -97,22 +113,37 @@ train_seconds=$(($(date +%s) - start))
 tail -3 "$out/train.log"
 fi
 
+replication_status=skipped
+if [[ ${limits[4]} -gt 0 ]]; then
 echo "== 4. $replication_algo replication on $device (stops at its time limit: ${limits[4]} s)"
 timeout "${limits[4]}" $python benchmarks/replication.py --algo "$replication_algo" --baselines "${replication_args[@]}" \
   -f "$out/replication" --train-args "--device $device" --output "$out/replication.json" > "$out/replication.log" 2>&1
 replication_status=$?
 tail -4 "$out/replication.log"
+fi
+
+pixels_status=skipped; pixels_seconds=1
+if [[ ${limits[6]} -gt 0 ]]; then
+echo "== 5. TDMPC2 beside SAC from pixels on $device: dmc/cartpole-swingup-pixels-v0 (stops at its time limit: ${limits[6]} s)"
+start=$(date +%s)
+timeout "${limits[6]}" $python -m sb3_tdmpc.compare --algos tdmpc2 sac --env dmc/cartpole-swingup-pixels-v0 --seeds 1 \
+  --jobs 2 "${pixel_args[@]}" -f "$out/pixels" --train-args "--device $device $pixel_train_args" -o "$out/pixels/compare" \
+  > "$out/pixels.log" 2>&1
+pixels_status=$?
+pixels_seconds=$(($(date +%s) - start))
+tail -8 "$out/pixels.log"
+fi
 
 echo "== summary"
 $python - "$out" "$device" "$tests_status" "$train_status" "$train_seconds" "$train_steps" "$replication_status" \
-  "$replication_algo" "$first_run_status" "$first_run_seconds" <<'EOF'
+  "$replication_algo" "$first_run_status" "$first_run_seconds" "$pixels_status" "$pixels_seconds" <<'EOF'
 import json, sys
 from pathlib import Path
 
 import numpy as np
 
 out, device, tests_status, train_status, seconds, steps, replication_status, replication_algo = sys.argv[1:9]
-first_run_status, first_run_seconds = sys.argv[9:]
+first_run_status, first_run_seconds, pixels_status, pixels_seconds = sys.argv[9:]
 rows = []
 if tests_status != "skipped":
     rows.append(("CUDA tests", "passed" if tests_status == "0" else f"exit status {tests_status} (see tests.log)"))
@@ -154,12 +185,30 @@ if train_status != "skipped":
     rows.append(("training", status))
     curve = ", ".join(f"step {int(t)}: {r.mean():.0f}" for t, r in zip(data["timesteps"], data["results"])) if data is not None else ""
     rows.append(("training eval return", curve or "no evaluation finished"))
-replication = "finished" if replication_status == "0" else f"stopped by its time limit (exit {replication_status})"
-rows.append(("replication", replication + ", see replication.log"))
-for path in sorted(Path(out, "replication").glob(f"{replication_algo}/*/evaluations.npz")):
-    with np.load(path) as log:
-        last = f"step {int(log['timesteps'][-1])}: {log['results'][-1].mean():.0f}" if len(log["timesteps"]) else "none"
-    rows.append((f"replication {path.parent.name}", f"last evaluation {last}"))
+if replication_status != "skipped":
+    replication = "finished" if replication_status == "0" else f"stopped by its time limit (exit {replication_status})"
+    rows.append(("replication", replication + ", see replication.log"))
+    for path in sorted(Path(out, "replication").glob(f"{replication_algo}/*/evaluations.npz")):
+        with np.load(path) as log:
+            last = f"step {int(log['timesteps'][-1])}: {log['results'][-1].mean():.0f}" if len(log["timesteps"]) else "none"
+        rows.append((f"replication {path.parent.name}", f"last evaluation {last}"))
+if pixels_status != "skipped":
+    pixels = "finished" if pixels_status == "0" else f"stopped by its time limit (exit {pixels_status})"
+    rows.append(("pixels", f"{pixels} after {pixels_seconds} s wall, see pixels.log (TD-MPC2's published curve in pixels/compare)"))
+    for algo in ("tdmpc2", "sac"):
+        for run in sorted(Path(out, "pixels", algo).glob("*_[0-9]*")):
+            monitor = run / "0.monitor.csv"
+            # Monitor rows after its two header lines: return, length (agent steps), time since the start; action repeat 2
+            lines = monitor.read_text().splitlines()[2:] if monitor.is_file() else []
+            episodes = [[float(value) for value in line.split(",")[:3]] for line in lines if line]
+            steps = int(sum(length for _, length, _ in episodes))
+            speed = f"{2 * steps / episodes[-1][2]:.1f} env steps/s" if episodes else "no episode finished"
+            last = "none"
+            if (run / "evaluations.npz").is_file():
+                with np.load(run / "evaluations.npz") as log:
+                    if len(log["timesteps"]):
+                        last = f"env step {2 * int(log['timesteps'][-1])}: {log['results'][-1].mean():.0f}"
+            rows.append((f"pixels {algo} {run.name}", f"{2 * steps} env steps in finished episodes ({speed}), last evaluation {last}"))
 width = max(len(name) for name, _ in rows)
 for name, value in rows:
     print(f"{name:<{width}}  {value}")

@@ -35,7 +35,7 @@ def test_device_check_dry_run_on_cpu(tmp_path):
         env=env,
         capture_output=True,
         text=True,
-        timeout=1200,
+        timeout=1500,
         check=False,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -49,6 +49,11 @@ def test_device_check_dry_run_on_cpu(tmp_path):
     assert re.search(r"training eval return +step 300: -?\d+", summary)
     assert re.search(r"replication +finished", summary)
     assert re.search(r"replication dmc-reacher-easy-v0_1 +last evaluation step 200: \d+", summary)
+    # pixels: both algorithms through compare, episodes of 20 agent steps, the evaluation at agent step 40
+    assert re.search(r"pixels +finished after \d+ s wall", summary)
+    for algo in ("tdmpc2", "sac"):
+        row = rf"pixels {algo} dmc-cartpole-swingup-pixels-v0_1 +80 env steps in finished episodes \([\d.]+ env steps/s\)"
+        assert re.search(row + r", last evaluation env step 80: \d+", summary), summary
     for name in ("speed_cpu.json", "tests.log", "train.log", "device.txt"):
         assert (tmp_path / name).is_file(), name
 
