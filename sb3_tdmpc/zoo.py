@@ -295,9 +295,13 @@ class TDMPCExperimentManager(ExperimentManager):
         return model
 
     def learn(self, model: BaseAlgorithm) -> None:
-        """The zoo's ``learn``; a continued run keeps its step count (``reset_num_timesteps=False``)."""
-        if not self.continue_training:
-            super().learn(model)
+        """
+        The zoo's ``learn``; a continued run keeps its step count (``reset_num_timesteps=False``). After a Ctrl-C (or
+        SIGTERM) only the progress bar is closed: the zoo ends its first callback, which here would run the evaluations
+        that wait for their updates at the interrupt instead of saving them with the model (``owed_evaluations``).
+        """
+        if self.algo == "ars" and self.n_envs > 1:
+            super().learn(model)  # the zoo's asynchronous ARS evaluation
             return
         kwargs: dict[str, Any] = {}
         if self.log_interval > -1:
@@ -307,12 +311,13 @@ class TDMPCExperimentManager(ExperimentManager):
         if self.callbacks:
             kwargs["callback"] = self.callbacks
         try:
-            model.learn(self.n_timesteps, reset_num_timesteps=False, **kwargs)
+            model.learn(self.n_timesteps, reset_num_timesteps=not self.continue_training, **kwargs)
         except KeyboardInterrupt:
             pass  # the model is saved, as the zoo does
         finally:
-            if self.callbacks:
-                self.callbacks[0].on_training_end()
+            for callback in self.callbacks:
+                if isinstance(callback, ProgressBarCallback):
+                    callback.on_training_end()
             assert model.env is not None
             model.env.close()
 

@@ -352,6 +352,55 @@ def test_a_checkpoint_keeps_the_evaluation_it_owes(tmp_path: Path):
     assert sb3_tdmpc.TDMPC.load(continued / "Pendulum-v1.zip").owed_evaluations == []
 
 
+INTERRUPTING_ENV = """
+import os
+import signal
+
+import gymnasium as gym
+
+
+class InterruptAt(gym.Wrapper):
+    \"\"\"Pendulum-v1 that sends its own process a SIGINT (a Ctrl-C) at its interrupt_at-th step.\"\"\"
+
+    def __init__(self, env, interrupt_at=None):
+        super().__init__(env)
+        self.interrupt_at, self.steps = interrupt_at, 0
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == self.interrupt_at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return self.env.step(action)
+
+
+gym.register("InterruptedPendulum-v1", lambda interrupt_at=None: InterruptAt(gym.make("Pendulum-v1"), interrupt_at),
+             max_episode_steps=200)
+"""
+
+
+def test_a_ctrl_c_keeps_the_evaluation_owed_for_the_continued_run(tmp_path: Path):
+    # Updates after each episode, seed phase 200 steps: the evaluation due at 200 waits for the burst at 400; a Ctrl-C
+    # at 300 saves it with the model (the zoo would run it at the interrupt, ending its first callback), and the run
+    # continued from the final save runs it right after the burst.
+    (tmp_path / "interrupting_env.py").write_text(INTERRUPTING_ENV)
+    entry = {"n_timesteps": 1000, "policy": "MlpPolicy", "train_freq": [1, "episode"], "gradient_steps": -1}
+    params = {"learning_starts": 200, "num_samples": 40, "num_elites": 4, "iterations": 1, "batch_size": 8}
+    entry.update(params, policy_kwargs="dict(latent_dim=16, mlp_dim=32, enc_dim=32)", buffer_size=2000)
+    (tmp_path / "tdmpc.yml").write_text(yaml.safe_dump({"InterruptedPendulum-v1": entry}))
+    common = ["--algo", "tdmpc", "--env", "InterruptedPendulum-v1", "--gym-packages", "interrupting_env", "-conf"]
+    common += ["tdmpc.yml", "-f", "logs", "--eval-freq", "200", "--eval-episodes", "1", "--save-replay-buffer"]
+    train(*common, "--env-kwargs", "interrupt_at:300", cwd=tmp_path)
+    run = tmp_path / "logs" / "tdmpc" / "InterruptedPendulum-v1_1"
+    stopped = sb3_tdmpc.TDMPC.load(run / "InterruptedPendulum-v1.zip")
+    assert stopped.num_timesteps == 299 and stopped.owed_evaluations == [[200, 200, 0]]  # the 300th step was cut
+    assert not (run / "evaluations.npz").exists()
+
+    train(*common, "-n", "200", "-i", str(run / "InterruptedPendulum-v1.zip"), cwd=tmp_path)
+    continued = tmp_path / "logs" / "tdmpc" / "InterruptedPendulum-v1_2"
+    with np.load(continued / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [200, 400]
+
+
 def test_continuing_from_a_checkpoint_loads_its_replay_buffer(tmp_path: Path):
     common = ["--algo", "tdmpc2", "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "-1", *TDMPC2_TINY]
     train(*common, "-n", "120", "--save-freq", "60", "--save-replay-buffer", cwd=tmp_path)
