@@ -235,20 +235,26 @@ def plot_learning(result: Json, path: Path) -> None:
 
 def draw(curves: dict[str, tuple[list[int], np.ndarray]], title: str, ylabel: str, path: Path) -> None:
     """Each label's mean over seeds with a marker per evaluation, and each seed's curve thin in the same color."""
+    draw_panels({title: curves}, ylabel, "env steps", path)
+
+
+def draw_panels(panels: dict[str, dict[str, tuple[list[int], np.ndarray]]], ylabel: str, xlabel: str, path: Path) -> None:
+    """One panel per title, side by side, drawn as :func:`draw` draws its curves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(figsize=(6.4, 3.6))
-    for index, (label, (steps, per_seed)) in enumerate(curves.items()):
-        color = f"C{index}"
-        axes.plot(steps, per_seed.mean(0), marker="o", color=color, label=f"{label} ({len(per_seed)} seeds)")
-        for seed in per_seed if len(per_seed) > 1 else []:
-            axes.plot(steps, seed, color=color, alpha=0.3, linewidth=0.8)
-    axes.set(title=title, xlabel="env steps", ylabel=ylabel)
-    axes.grid(alpha=0.3)
-    axes.legend(fontsize=8)
+    figure, all_axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 3.6), squeeze=False)
+    for axes, (title, curves) in zip(all_axes[0], panels.items(), strict=True):
+        for index, (label, (steps, per_seed)) in enumerate(curves.items()):
+            color = f"C{index}"
+            axes.plot(steps, per_seed.mean(0), marker="o", color=color, label=f"{label} ({len(per_seed)} seeds)")
+            for seed in per_seed if len(per_seed) > 1 else []:
+                axes.plot(steps, seed, color=color, alpha=0.3, linewidth=0.8)
+        axes.set(title=title, xlabel=xlabel, ylabel=ylabel)
+        axes.grid(alpha=0.3)
+        axes.legend(fontsize=8)
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=100, metadata={"Software": None})
@@ -504,7 +510,25 @@ def replication_page(results: dict[str, Json]) -> list[str]:
             ]
             lines += ["Interquartile mean of score / 1000 over tasks and seeds [95% stratified bootstrap interval]:", ""]
             lines += list_table(["step", *sources], rows)
+        lines += image(name, f"{result['algo']} and its baselines beside the published curves, per task")
     return lines
+
+
+def plot_replication(result: Json, path: Path) -> None:
+    """Per task, our runs of each algorithm and the authors' seeds, up to the budget."""
+    panels = {}
+    for task, report in result["tasks"].items():
+        curves: dict[str, tuple[list[int], np.ndarray]] = {}
+        for algo, ours in report["ours"].items():
+            curves[algo] = (ours["steps"], np.asarray(ours["per_seed"], dtype=float))
+        for algo, paper in report["paper"].items():
+            steps = np.asarray(paper["steps"])
+            kept = steps <= result["budget_steps"]
+            per_seed = np.asarray(paper["per_seed"], dtype=float).T  # stored (steps, seeds)
+            curves[f"{algo} (paper)"] = (steps[kept].tolist(), per_seed[:, kept])
+        panels[task] = curves
+    unit = next(iter(result["tasks"].values())).get("step_unit", "agent")
+    draw_panels(panels, "mean eval return", f"{unit} steps", path)
 
 
 def range_cell(values: np.ndarray) -> str:
@@ -596,6 +620,7 @@ PLOTS: dict[str, Callable[[Json, Path], None]] = {
     "learning_": plot_learning,
     "adaptation_": plot_adaptation,
     "compare_": plot_compare,
+    REPLICATION_PREFIX: plot_replication,
 }
 
 

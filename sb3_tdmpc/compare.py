@@ -48,7 +48,7 @@ from scipy import stats
 from sb3_tdmpc.common.callbacks import short_task_name
 from sb3_tdmpc.envs import paper_task_name
 from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT, tdmpc_action_repeat
-from sb3_tdmpc.run_folders import saved_yaml
+from sb3_tdmpc.run_folders import run_env_kwargs, saved_model_timesteps, saved_yaml
 
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
 PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
@@ -393,11 +393,11 @@ def run_action_repeat(path: Path, env_id: str) -> int:
     """
     :param path: zoo run folder
     :param env_id: the env id the run trained on
-    :return: the run's action repeat: its ``env_kwargs`` (as saved in ``config.yml``) or the default of the id
-        (2 for ``dmc/`` and ``mw/`` ids, else 1)
+    :return: the run's action repeat: its ``env_kwargs`` (:func:`~sb3_tdmpc.run_folders.run_env_kwargs`: the command
+        line's, else the yml entry's) or the default of the id (2 for ``dmc/`` and ``mw/`` ids, else 1)
     """
-    env_kwargs = saved_yaml(path, "config.yml").get("env_kwargs") or {}
-    if isinstance(env_kwargs, dict) and "action_repeat" in env_kwargs:
+    env_kwargs = run_env_kwargs(path)
+    if "action_repeat" in env_kwargs:
         return int(env_kwargs["action_repeat"])
     return PAPER_ACTION_REPEAT if paper_task_name(env_id) is not None else 1
 
@@ -598,8 +598,15 @@ def differences(settings: list[dict[str, Any]], keys: tuple[str, ...]) -> list[s
 
 
 def environment_differences(runs: dict[str, list[Path]]) -> list[str]:
-    """:return: the env-related hyperparameters (wrappers, normalization...) that differ between runs"""
-    configs = [config for run_dirs in runs.values() for path in run_dirs if (config := saved_yaml(path, "config.yml"))]
+    """
+    :return: the env-related hyperparameters (wrappers, normalization...) that differ between runs (``env_kwargs``:
+        those each run trained with, its command line's over its yml entry's)
+    """
+    configs = []
+    for path in (path for run_dirs in runs.values() for path in run_dirs):
+        config = saved_yaml(path, "config.yml")
+        if config:
+            configs.append({**config, "env_kwargs": run_env_kwargs(path) or None})
     return differences(configs, ENV_HYPERPARAMS)
 
 
@@ -610,12 +617,16 @@ def run_settings(path: Path) -> dict[str, Any]:
 
     :param path: zoo run folder
     :return: ``seed`` and the ``EVAL_SETTINGS`` (from ``args.yml``, the training steps from ``config.yml`` when
-        ``-n`` was not given; None when not saved), ``n_evaluations`` and ``last_evaluation`` (from ``evaluations.npz``)
+        ``-n`` was not given; None when not saved; a run that continued a model, ``-i``, counts the model's steps
+        too where its file can be read), ``n_evaluations`` and ``last_evaluation`` (from ``evaluations.npz``)
     """
     args, config = saved_yaml(path, "args.yml"), saved_yaml(path, "config.yml")
     n_timesteps = args.get("n_timesteps", -1)
     if n_timesteps <= 0:
         n_timesteps = config.get("n_timesteps")
+    trained_agent = args.get("trained_agent") or ""
+    if trained_agent and n_timesteps is not None:
+        n_timesteps += saved_model_timesteps(Path(trained_agent)) or 0  # the continued model's steps
     with np.load(path / "evaluations.npz") as log:
         timesteps = log["timesteps"]
     return {

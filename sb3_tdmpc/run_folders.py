@@ -1,6 +1,8 @@
 """Reading the run folders the zoo writes (``<log folder>/<algo>/<env>_<id>/``) without running code from them."""
 
+import json
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,24 @@ def saved_yaml(run: Path, name: str) -> dict[str, Any]:
     """:return: the ``<env>/<name>`` file (``args.yml`` or ``config.yml``) the zoo saved into a run folder, {} if none"""
     path = next(run.glob(f"*/{name}"), None)
     return {} if path is None else dict(yaml.load(path.read_text(), Loader=RunFileLoader))
+
+
+def run_env_kwargs(run: Path) -> dict[str, Any]:
+    """
+    :return: the ``env_kwargs`` a zoo run trained with: those of its command line (``--env-kwargs``, in ``args.yml``),
+        which the zoo uses over the yml entry's, else the yml entry's (``config.yml``), {} if neither
+    """
+    env_kwargs = saved_yaml(run, "args.yml").get("env_kwargs") or saved_yaml(run, "config.yml").get("env_kwargs")
+    return dict(env_kwargs) if isinstance(env_kwargs, dict) else {}
+
+
+def saved_model_timesteps(path: Path) -> int | None:
+    """:return: the ``num_timesteps`` of a model file saved by SB3 (its ``data`` entry), None if it cannot be read"""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return int(json.loads(archive.read("data"))["num_timesteps"])
+    except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile):
+        return None
 
 
 def run_id(run: Path) -> int:

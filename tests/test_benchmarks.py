@@ -297,6 +297,12 @@ def test_replication_report_against_the_published_seeds(tmp_path, capsys, monkey
         in capsys.readouterr().out
     )
     assert str(tmp_path) not in output.read_text()
+    # the results page's plot of it: one panel per task
+    pages = load_benchmark("results_pages")
+    pages.plot_replication(result, tmp_path / "replication.png")
+    assert (tmp_path / "replication.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    page = "\n".join(pages.replication_page({"replication_tdmpc": result}))
+    assert ".. image:: /results/plots/replication_tdmpc.png" in page and "cup-catch, env" in page
 
 
 def test_an_evaluation_within_an_episode_after_a_published_point_matches_it():

@@ -1,5 +1,7 @@
 """``sb3_tdmpc.compare`` on hand-made run folders (no training): the band, the plot and results.md."""
 
+import json
+import zipfile
 from collections import OrderedDict
 from pathlib import Path
 
@@ -294,6 +296,49 @@ def test_runs_at_another_action_repeat_are_drawn_in_simulator_steps(tmp_path: Pa
     row = next(line for line in results.splitlines() if line.startswith("| TD-MPC official repo (paper)"))
     assert "375.8 [" in row and "930.8 [" in row
     assert "**The runs used different environment settings" not in results
+
+
+def test_action_repeat_given_on_the_command_line_counts(tmp_path: Path):
+    # tdmpc.yml sets the action repeat (config.yml); sac.yml does not, the run got --env-kwargs action_repeat:4, which
+    # the zoo saves in args.yml only
+    logs, env_name = tmp_path / "logs", "dmc-cup-catch-v0"
+    tdmpc = write_zoo_run(logs, "tdmpc", 1, [100.0, 300.0], seed=0, eval_freq=5000, n_timesteps=10000, env_name=env_name)
+    config = OrderedDict([("env_kwargs", {"action_repeat": 4}), ("n_timesteps", 10000.0), ("policy", "MlpPolicy")])
+    (tdmpc / env_name / "config.yml").write_text(yaml.dump(config))
+    sac = write_zoo_run(logs, "sac", 1, [200.0, 250.0], seed=0, eval_freq=5000, n_timesteps=10000, env_name=env_name)
+    args = yaml.unsafe_load((sac / env_name / "args.yml").read_text())
+    args["env_kwargs"] = {"action_repeat": 4}
+    (sac / env_name / "args.yml").write_text(yaml.dump(OrderedDict(sorted(args.items()))))
+    output = tmp_path / "out"
+    main(["--algos", "tdmpc", "sac", "--env", "dmc/cup-catch-v0", "-f", str(logs), "--plot-only", "-o", str(output)])
+    results = read_results(output)
+    assert "action repeat of the runs: tdmpc 4, sac 4." in results
+    assert "**The runs used different environment settings" not in results
+    sac_row = next(line for line in results.splitlines() if line.startswith("| sac "))
+    header = next(line for line in results.splitlines() if line.startswith("|") and "Algorithm" in line)
+    assert [cell.strip() for cell in header.split("|")[3:-1]] == ["20,000", "40,000"]
+    assert "200.0 [" in sac_row.split("|")[3] and "250.0 [" in sac_row.split("|")[4]
+
+
+def test_a_continued_run_counts_the_steps_of_the_model_it_continued(tmp_path: Path):
+    logs = tmp_path / "logs"
+    write_zoo_run(logs, "tdmpc", 1, [-1500.0], seed=0, n_timesteps=10000)  # stopped after its first evaluation
+    write_zoo_run(logs, "sac", 1, [-1400.0, -700.0], seed=0, n_timesteps=10000)
+    continued = write_zoo_run(logs, "tdmpc", 2, [-1500.0, -300.0], seed=0, n_timesteps=2000)  # -n 2000 from step 8000
+    model = logs / "tdmpc" / f"{ENV_ID}_1" / f"{ENV_ID}.zip"
+    with zipfile.ZipFile(model, "w") as archive:  # the entry of SB3's model file that holds num_timesteps
+        archive.writestr("data", json.dumps({"num_timesteps": 8000, "learning_rate": 0.001}))
+    args_file = continued / ENV_ID / "args.yml"
+    args = yaml.unsafe_load(args_file.read_text())
+    args["trained_agent"] = str(model)
+    args_file.write_text(yaml.dump(OrderedDict(sorted(args.items()))))
+    main(["--algos", "tdmpc", "sac", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
+    results = read_results(tmp_path / "out")
+    assert "different evaluation settings" not in results
+    assert "Evaluation: every 1000 steps, 3 episodes, 2 eval env(s), 10000 training steps." in results
+    model.unlink()  # the continued model gone: its -n steps only
+    main(["--algos", "tdmpc", "sac", "--env", ENV_ID, "-f", str(logs), "--plot-only", "-o", str(tmp_path / "out")])
+    assert "n_timesteps: 10000 vs 2000" in read_results(tmp_path / "out")
 
 
 def test_run_files_are_read_without_running_code_from_them(tmp_path: Path):
