@@ -25,12 +25,15 @@ def test_symlog_symexp_inverse():
 
 
 def test_two_hot_expectation_and_clamping():
-    x = th.tensor([[0.0], [1.0], [-3.5], [123.0], [1e9], [-1e9]])
+    # symexp(+-9.9): halfway between the two outermost bins at either end
+    x = th.tensor([[0.0], [1.0], [-3.5], [123.0], [1e9], [-1e9], [math.expm1(9.9)], [-math.expm1(9.9)]])
     target = two_hot(x, 101, -10.0, 10.0)
-    th.testing.assert_close(target.sum(-1), th.ones(6))
+    th.testing.assert_close(target.sum(-1), th.ones(8))
     assert (target > 0).sum(-1).max() <= 2
     expected = symlog(x).clamp(-10, 10).squeeze(-1)
     th.testing.assert_close(target @ BINS, expected, rtol=1e-5, atol=1e-5)
+    th.testing.assert_close(target[6, 99:], th.tensor([0.5, 0.5]), rtol=1e-3, atol=1e-3)
+    th.testing.assert_close(target[7, :2], th.tensor([0.5, 0.5]), rtol=1e-3, atol=1e-3)
     # two_hot_inv of log(two_hot) recovers the (clamped) value
     th.testing.assert_close(two_hot_inv(th.log(target + 1e-12), BINS).squeeze(-1), symexp(expected), rtol=1e-3, atol=1e-3)
 

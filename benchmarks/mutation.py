@@ -1,0 +1,725 @@
+"""
+Mutation testing of the core of the package: the planner, the replay buffers, both algorithms' losses and updates.
+
+A mutant changes one thing in one target function: an arithmetic or comparison operator, a numeric or boolean
+constant, ``and``/``or``, a unary minus or ``not``, the test of an ``if`` (negated), or removes a call statement
+(``loss.backward()``, ``optimizer.step()``, ...). An unmutated run of the test files records which tests execute
+which lines of the target modules (and how long each takes); each mutant then runs the tests that execute its lines,
+fastest first, until one fails (killed) or all pass (survived). A mutant that no test executes is "not covered"; one
+that runs past its time limit counts as killed ("timeout"). The mutated module is compiled from the mutated syntax
+tree in a forked child of this process (which has torch, SB3 and pytest imported, but not the package), so that
+nothing on disk changes and each mutant costs one pytest collection, not one interpreter start.
+
+Prints the score per module and writes every result, with the survivors and the reasons of those judged equivalent
+(``EQUIVALENT``), to ``benchmarks/results/mutation.json``:
+
+    python benchmarks/mutation.py
+    python benchmarks/mutation.py --modules sb3_tdmpc.common.distributional --max-mutants 20
+    python benchmarks/mutation.py --modules sb3_tdmpc.common.planner --only-lines 250-300 --report-only
+
+Not part of the test suite: a full run takes hours on a 2-core machine (``--workers`` runs mutants side by side).
+"""
+
+import argparse
+import ast
+import copy
+import dataclasses
+import datetime
+import importlib.abc
+import importlib.util
+import json
+import linecache
+import os
+import platform
+import random
+import shlex
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "mutation.json"
+
+# module -> the functions mutated (qualified names; None: every function of the module)
+TARGETS: dict[str, list[str] | None] = {
+    "sb3_tdmpc.common.planner": [
+        "MPPIConfig.__post_init__",
+        "LinearSchedule.__call__",
+        "rollout_return",
+        "estimate_value",
+        "plan",
+    ],
+    "sb3_tdmpc.tdmpc2.tdmpc2": ["weighted_mse", "TDMPC2.planner_config", "TDMPC2._update", "TDMPC2._update_policy_prior"],
+    "sb3_tdmpc.tdmpc.tdmpc": [
+        "TDMPC.planner_config",
+        "TDMPC.planning_horizon",
+        "TDMPC.planning_min_std",
+        "TDMPC._update_schedules",
+        "TDMPC._update",
+        "TDMPC._update_policy",
+    ],
+    "sb3_tdmpc.common.buffers": [
+        "_gather_observation_sequence",
+        "_SequenceWindowMixin.add",
+        "_SequenceWindowMixin._record_transition",
+        "_SequenceWindowMixin.set_last_planner_stats",
+        "_SequenceWindowMixin.truncate_last_episodes",
+        "_SequenceWindowMixin.can_sample",
+        "_SequenceWindowMixin._sample_window_starts",
+        "_SequenceWindowMixin.sample",
+        "_SequenceWindowMixin._window_rows",
+        "_SequenceWindowMixin._stored_rewards_and_terminations",
+        "_SequenceWindowMixin._gather_transitions",
+        "SequenceReplayBuffer._get_samples",
+        "DictSequenceReplayBuffer._get_samples",
+        "DictSequenceReplayBuffer._relabel_windows",
+    ],
+    "sb3_tdmpc.common.prioritized": None,
+    "sb3_tdmpc.tdmpc2.world_model": [
+        "percentile",
+        "WorldModel.with_task",
+        "WorldModel.encode",
+        "WorldModel.next",
+        "WorldModel.reward",
+        "WorldModel.predicted_reward",
+        "WorldModel.termination",
+        "WorldModel.pi",
+        "WorldModel.terminal_value",
+        "WorldModel.Q",
+        "WorldModel.soft_update_target_q",
+        "WorldModel.update_q_scale",
+    ],
+    "sb3_tdmpc.tdmpc.world_model": [
+        "frozen",
+        "TOLD.encode",
+        "TOLD.next",
+        "TOLD.reward",
+        "TOLD.predicted_reward",
+        "TOLD.pi",
+        "TOLD.Q",
+        "TOLD.terminal_value",
+    ],
+    "sb3_tdmpc.common.base": ["TDMPCBase.train", "TDMPCBase._gradient_step", "TDMPCBase._optimizer_step"],
+    "sb3_tdmpc.common.distributional": None,
+}
+
+# The test files whose tests may kill a mutant (tests that start subprocesses would not see it and are left out).
+TEST_FILES = [
+    "tests/test_math.py",
+    "tests/test_planner.py",
+    "tests/test_tdmpc.py",
+    "tests/test_buffers.py",
+    "tests/test_buffer_properties.py",
+    "tests/test_prioritized.py",
+    "tests/test_her.py",
+    "tests/test_image_buffer.py",
+    "tests/test_run.py",
+    "tests/test_save_load.py",
+    "tests/test_predict.py",
+    "tests/test_act.py",
+    "tests/test_multitask_model.py",
+    "tests/test_precision.py",
+    "tests/test_graphs.py",
+    "tests/test_deterministic.py",
+    "tests/test_adaptation.py",
+    "tests/test_tdmpc_pixels.py",
+]
+
+# Survivors judged equivalent (no observable behaviour differs): (module, source line, original, mutant) -> why.
+_TWO_HOT_LOWER = "lower = position.floor().nan_to_num(0.0).clamp(0, num_bins - 1)"
+EQUIVALENT: dict[tuple[str, str, str, str], str] = {
+    ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "num_bins - 1", "num_bins + 1"): (
+        "the position is already clamped to [0, num_bins - 1], so its floor never exceeds the bound"
+    ),
+    ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "1", "2"): (
+        "a position of num_bins - 1 then puts weight 0 on bin num_bins - 2 and 1 on the last bin: the same target"
+    ),
+    ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "0.0", "1.0"): (
+        "only a NaN target reaches it, whose weights are NaN at any index: the loss is NaN and the update raises either way"
+    ),
+}
+
+# Calls whose removal only changes what is logged or warned about.
+REPORTING_CALLS = {"record", "warn", "info", "debug", "print", "dump"}
+
+BINARY_SWAPS = {
+    ast.Add: ast.Sub,
+    ast.Sub: ast.Add,
+    ast.Mult: ast.Div,
+    ast.Div: ast.Mult,
+    ast.FloorDiv: ast.Div,
+    ast.Mod: ast.FloorDiv,
+    ast.Pow: ast.Mult,
+    ast.BitAnd: ast.BitOr,
+    ast.BitOr: ast.BitAnd,
+    ast.LShift: ast.RShift,
+    ast.RShift: ast.LShift,
+}
+COMPARE_SWAPS = {
+    ast.Lt: ast.LtE,
+    ast.LtE: ast.Lt,
+    ast.Gt: ast.GtE,
+    ast.GtE: ast.Gt,
+    ast.Eq: ast.NotEq,
+    ast.NotEq: ast.Eq,
+    ast.Is: ast.IsNot,
+    ast.IsNot: ast.Is,
+    ast.In: ast.NotIn,
+    ast.NotIn: ast.In,
+}
+
+
+@dataclasses.dataclass
+class Mutant:
+    """One change to one target function: ``index`` counts the mutation sites of its module in traversal order."""
+
+    module: str
+    function: str
+    index: int
+    kind: str
+    line: int
+    column: int
+    end_line: int
+    original: str
+    mutated: str
+    context: str  # the source line where the mutant starts
+    status: str = "pending"  # killed | survived | timeout | not covered | error
+    tests_run: int = 0
+    seconds: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------------------- mutants
+
+
+def module_path(module: str) -> Path:
+    return ROOT / Path(*module.split(".")).with_suffix(".py")
+
+
+def target_functions(tree: ast.Module, names: list[str] | None) -> list[tuple[str, ast.AST]]:
+    """The (qualified name, node) of the functions to mutate, in source order."""
+    found: list[tuple[str, ast.AST]] = []
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.ClassDef):
+                visit(child, f"{prefix}{child.name}.")
+            elif isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                name = f"{prefix}{child.name}"
+                if names is None or name in names:
+                    found.append((name, child))
+
+    visit(tree, "")
+    missing = set(names or ()) - {name for name, _ in found}
+    if missing:
+        raise SystemExit(f"mutation: no function {sorted(missing)} in the target module; update TARGETS")
+    return found
+
+
+def _is_reporting_call(call: ast.Call) -> bool:
+    func = call.func
+    name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else ""
+    return name in REPORTING_CALLS
+
+
+def _skipped_subtrees(function: ast.AST) -> set[int]:
+    """ids of nodes not to mutate: annotations, docstrings, f-strings, raise/assert statements and reporting calls."""
+    skipped: set[int] = set()
+
+    def skip(node: ast.AST | None) -> None:
+        if node is not None:
+            skipped.update(id(inner) for inner in ast.walk(node))
+
+    for node in ast.walk(function):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            skip(node.returns)
+            for arg in node.args.args + node.args.kwonlyargs + node.args.posonlyargs:
+                skip(arg.annotation)
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                skip(body[0])
+            for default in node.args.defaults + [d for d in node.args.kw_defaults if d is not None]:
+                skip(default)
+        elif isinstance(node, ast.AnnAssign):
+            skip(node.annotation)
+        elif isinstance(node, (ast.JoinedStr, ast.Raise, ast.Assert)):
+            skip(node)
+        elif isinstance(node, ast.Call) and _is_reporting_call(node):
+            skip(node)
+    return skipped
+
+
+def mutation_sites(function: ast.AST, source: str, lines: list[str]) -> list[tuple[ast.AST, str, str]]:
+    """The sites of one function, in traversal order: (node, kind, description of the mutant)."""
+    skipped = _skipped_subtrees(function)
+    sites: list[tuple[ast.AST, str, str]] = []
+    for node in ast.walk(function):
+        if id(node) in skipped or "pragma: no mutate" in lines[getattr(node, "lineno", 1) - 1]:
+            continue
+        if isinstance(node, ast.BinOp) and type(node.op) in BINARY_SWAPS:
+            if any(isinstance(side, ast.Constant) and isinstance(side.value, str) for side in (node.left, node.right)):
+                continue
+            sites.append((node, "operator", f"{type(node.op).__name__} -> {BINARY_SWAPS[type(node.op)].__name__}"))
+        elif isinstance(node, ast.AugAssign) and type(node.op) in BINARY_SWAPS:
+            sites.append((node, "operator", f"{type(node.op).__name__}= -> {BINARY_SWAPS[type(node.op)].__name__}="))
+        elif isinstance(node, ast.Compare):
+            for position, op in enumerate(node.ops):
+                if type(op) in COMPARE_SWAPS:
+                    sites.append((node, f"compare:{position}", f"{type(op).__name__} -> {COMPARE_SWAPS[type(op)].__name__}"))
+        elif isinstance(node, ast.Constant) and type(node.value) in (int, float, bool):
+            sites.append((node, "constant", "True <-> False" if isinstance(node.value, bool) else "+1"))
+        elif isinstance(node, ast.BoolOp):
+            sites.append((node, "boolean", "and <-> or"))
+        elif isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.Not)):
+            sites.append((node, "unary", f"drop {type(node.op).__name__}"))
+        elif isinstance(node, ast.If) and not isinstance(node.test, (ast.Compare, ast.UnaryOp)):
+            sites.append((node, "negate", "if not"))
+        elif isinstance(node, ast.Expr) and isinstance(node.value, ast.Call) and not _is_reporting_call(node.value):
+            sites.append((node, "remove call", "statement removed"))
+    return sites
+
+
+def mutate_node(node: ast.AST, kind: str) -> ast.AST:
+    """A mutated copy of ``node`` (same location)."""
+    new = copy.deepcopy(node)
+    if kind == "operator":
+        new.op = BINARY_SWAPS[type(node.op)]()  # type: ignore[attr-defined]
+    elif kind.startswith("compare:"):
+        position = int(kind.split(":")[1])
+        new.ops[position] = COMPARE_SWAPS[type(node.ops[position])]()  # type: ignore[attr-defined]
+    elif kind == "constant":
+        value = node.value  # type: ignore[attr-defined]
+        new.value = (not value) if isinstance(value, bool) else value + 1  # type: ignore[attr-defined]
+    elif kind == "boolean":
+        new.op = ast.Or() if isinstance(node.op, ast.And) else ast.And()  # type: ignore[attr-defined]
+    elif kind == "unary":
+        new = copy.deepcopy(node.operand)  # type: ignore[attr-defined]
+    elif kind == "negate":
+        new.test = ast.UnaryOp(op=ast.Not(), operand=new.test)  # type: ignore[attr-defined]
+    elif kind == "remove call":
+        new = ast.Pass()
+    else:
+        raise ValueError(kind)
+    return ast.copy_location(ast.fix_missing_locations(ast.copy_location(new, node)), node)
+
+
+def _text(node: ast.AST, source: str) -> str:
+    if isinstance(node, ast.If):  # the header only
+        return f"if {ast.get_source_segment(source, node.test) or ast.unparse(node.test)}:"
+    return " ".join((ast.get_source_segment(source, node) or ast.unparse(node)).split())
+
+
+def enumerate_mutants(module: str, names: list[str] | None) -> list[Mutant]:
+    source = module_path(module).read_text()
+    tree = ast.parse(source)
+    lines = source.splitlines()
+    mutants: list[Mutant] = []
+    for function, node in target_functions(tree, names):
+        for site, kind, _ in mutation_sites(node, source, lines):
+            mutated = mutate_node(site, kind)
+            original_text = _text(site, source)
+            if isinstance(site, ast.If):
+                mutated_text = f"if {ast.unparse(mutated.test)}:"  # type: ignore[attr-defined]
+            else:
+                mutated_text = ast.unparse(mutated)
+            end_line = site.lineno if isinstance(site, ast.If) else site.end_lineno or site.lineno
+            context = lines[site.lineno - 1].strip()
+            mutants.append(
+                Mutant(
+                    module,
+                    function,
+                    len(mutants),
+                    kind,
+                    site.lineno,
+                    site.col_offset,
+                    end_line,
+                    original_text,
+                    mutated_text,
+                    context,
+                )
+            )
+    return mutants
+
+
+def mutated_code(mutant: Mutant, names: list[str] | None) -> Any:
+    """The module's code object with the mutant applied (sites are found again in the same order)."""
+    path = module_path(mutant.module)
+    source = path.read_text()
+    tree = ast.parse(source)
+    lines = source.splitlines()
+    sites = [site for _, node in target_functions(tree, names) for site in mutation_sites(node, source, lines)]
+    target, kind, _ = sites[mutant.index]
+    replacement = mutate_node(target, kind)
+
+    class Replace(ast.NodeTransformer):
+        def generic_visit(self, node: ast.AST) -> ast.AST:
+            if node is target:
+                return replacement
+            return super().generic_visit(node)
+
+    tree = Replace().visit(tree)
+    ast.fix_missing_locations(tree)
+    return compile(tree, str(path), "exec")
+
+
+# ------------------------------------------------------------------------------------------------------ processes
+
+
+class MutantFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Serves one module from a code object instead of its file."""
+
+    def __init__(self, module: str, code: Any, path: str):
+        self.module, self.code, self.path = module, code, path
+
+    def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> Any:
+        if fullname != self.module:
+            return None
+        spec = importlib.util.spec_from_loader(fullname, self, origin=self.path)
+        spec.has_location = True  # type: ignore[union-attr]
+        return spec
+
+    def create_module(self, spec: Any) -> None:
+        return None
+
+    def exec_module(self, module: Any) -> None:
+        module.__file__ = self.path
+        exec(self.code, module.__dict__)
+
+
+class LineCoverage:
+    """pytest plugin: per test, the lines of the target files it executes, its duration and whether it passed."""
+
+    def __init__(self, files: set[str]):
+        self.files = files
+        self.tests: dict[str, dict[str, Any]] = {}
+        self._lines: set[tuple[str, int]] = set()
+        self._passed = True
+
+    def _trace(self, frame: Any, event: str, arg: Any) -> Any:
+        filename = frame.f_code.co_filename
+        if filename not in self.files:
+            return None
+        self._lines.add((filename, frame.f_lineno))
+
+        def local(frame: Any, event: str, arg: Any) -> Any:
+            if event == "line":
+                self._lines.add((filename, frame.f_lineno))
+            return local
+
+        return local
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(self, item: Any, nextitem: Any) -> Any:
+        self._lines, self._passed = set(), True
+        start = time.perf_counter()
+        sys.settrace(self._trace)
+        try:
+            yield
+        finally:
+            sys.settrace(None)
+        lines: dict[str, set[int]] = {}
+        for filename, line in self._lines:
+            lines.setdefault(filename, set()).add(line)
+        self.tests[item.nodeid] = {
+            "seconds": round(time.perf_counter() - start, 3),
+            "passed": self._passed,
+            "lines": {name: sorted(values) for name, values in lines.items()},
+        }
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_makereport(self, item: Any, call: Any) -> Any:
+        outcome = yield
+        report = outcome.get_result()
+        if report.failed or report.skipped:
+            self._passed = False
+
+
+def machine_and_versions() -> dict[str, Any]:
+    """The machine summary and library versions, read in a forked child (this process does not import the package)."""
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            os.close(read_end)
+            import stable_baselines3
+
+            from sb3_tdmpc import __version__
+            from sb3_tdmpc.common.hardware import machine_summary
+
+            versions = {
+                "python": platform.python_version(),
+                "sb3_tdmpc": __version__,
+                "stable_baselines3": stable_baselines3.__version__,
+            }
+            with os.fdopen(write_end, "w") as pipe:
+                json.dump({"machine": machine_summary("cpu"), "versions": versions}, pipe)
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(write_end)
+    with os.fdopen(read_end) as pipe:
+        text = pipe.read()
+    os.waitpid(pid, 0)
+    return json.loads(text)
+
+
+def _silence() -> None:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+
+
+PYTEST_OPTIONS = ["-q", "-p", "no:cacheprovider", "--assert=plain", "-W", "ignore", "-m", "not slow and not cuda"]
+
+
+def run_coverage(test_files: list[str], files: set[str], output: Path, log: Path) -> None:
+    """In a forked child: the unmutated tests with line coverage, written to ``output`` as JSON."""
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            plugin = LineCoverage(files)
+            pytest.main([*test_files, *PYTEST_OPTIONS, "-p", "no:randomly"], plugins=[plugin])
+            output.write_text(json.dumps(plugin.tests))
+            code = 0
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    if os.waitstatus_to_exitcode(status) != 0 or not output.exists():
+        raise SystemExit(f"mutation: the unmutated coverage run failed; see {log}")
+
+
+def start_mutant(mutant: Mutant, names: list[str] | None, tests: list[str]) -> int:
+    """Fork a child that runs ``tests`` against the mutant; its exit code is pytest's (0: the mutant survived)."""
+    code = mutated_code(mutant, names)
+    pid = os.fork()
+    if pid == 0:
+        rc = 98
+        try:
+            os.setpgid(0, 0)
+            _silence()
+            path = str(module_path(mutant.module))
+            sys.meta_path.insert(0, MutantFinder(mutant.module, code, path))
+            linecache.checkcache(path)
+            rc = int(pytest.main([*tests, "-x", *PYTEST_OPTIONS]))
+        except BaseException:
+            rc = 99
+        finally:
+            os._exit(rc)
+    return pid
+
+
+# ------------------------------------------------------------------------------------------------------ scheduling
+
+
+def covering_tests(
+    mutant: Mutant, coverage: dict[str, dict[str, Any]], max_seconds: float, budget: float
+) -> list[tuple[str, float]]:
+    """
+    The passing tests that execute a line of the mutant, fastest first, as many as fit in ``budget`` seconds (their
+    unmutated durations; at least one).
+    """
+    path = str(module_path(mutant.module))
+    wanted = set(range(mutant.line, mutant.end_line + 1))
+    found = []
+    for nodeid, record in coverage.items():
+        if record["passed"] and record["seconds"] <= max_seconds and wanted & set(record["lines"].get(path, ())):
+            found.append((nodeid, record["seconds"]))
+    chosen: list[tuple[str, float]] = []
+    for nodeid, seconds in sorted(found, key=lambda pair: pair[1]):
+        if chosen and sum(spent for _, spent in chosen) + seconds > budget:
+            break
+        chosen.append((nodeid, seconds))
+    return chosen
+
+
+def run_mutants(mutants: list[Mutant], coverage: dict[str, Any], args: argparse.Namespace, save: Any) -> None:
+    """Run the pending mutants, ``args.workers`` at a time; ``save`` is called after each result."""
+    running: dict[int, tuple[Mutant, float, float]] = {}
+    queue = [mutant for mutant in mutants if mutant.status == "pending"]
+    while queue or running:
+        while queue and len(running) < args.workers:
+            mutant = queue.pop(0)
+            tests = covering_tests(mutant, coverage, args.max_test_seconds, args.budget)
+            if not tests:
+                mutant.status = "not covered"
+                save()
+                continue
+            mutant.tests_run = len(tests)
+            limit = args.timeout_factor * sum(seconds for _, seconds in tests) + args.timeout_extra
+            pid = start_mutant(mutant, TARGETS[mutant.module], [nodeid for nodeid, _ in tests])
+            running[pid] = (mutant, time.perf_counter(), limit)
+        time.sleep(0.05)
+        for pid, (mutant, started, limit) in list(running.items()):
+            done, status = os.waitpid(pid, os.WNOHANG)
+            elapsed = time.perf_counter() - started
+            if done == 0 and elapsed < limit:
+                continue
+            if done == 0:
+                os.killpg(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                mutant.status = "timeout"
+            else:
+                code = os.waitstatus_to_exitcode(status)
+                mutant.status = {0: "survived", 1: "killed", 99: "error"}.get(code, "killed")
+            mutant.seconds = round(elapsed, 2)
+            del running[pid]
+            print(
+                f"{mutant.status:>11}  {mutant.module}:{mutant.line}:{mutant.column}  {mutant.original}  ->  {mutant.mutated}",
+                flush=True,
+            )
+            save()
+
+
+# ------------------------------------------------------------------------------------------------------- reporting
+
+
+def summary(mutants: list[Mutant]) -> list[dict[str, Any]]:
+    rows = []
+    for module in dict.fromkeys(mutant.module for mutant in mutants):
+        mine = [mutant for mutant in mutants if mutant.module == module]
+        count = {
+            status: sum(m.status == status for m in mine)
+            for status in ("killed", "timeout", "survived", "not covered", "error", "pending")
+        }
+        equivalent = sum(m.status in ("survived", "not covered") and equivalence(m) is not None for m in mine)
+        judged = len(mine) - count["pending"] - count["error"]
+        detected = count["killed"] + count["timeout"]
+        rows.append(
+            {
+                "module": module,
+                "mutants": len(mine),
+                **{status.replace(" ", "_"): value for status, value in count.items()},
+                "equivalent": equivalent,
+                "score": detected / judged if judged else None,
+                "score_without_equivalent": detected / (judged - equivalent) if judged - equivalent else None,
+            }
+        )
+    return rows
+
+
+def equivalence(mutant: Mutant) -> str | None:
+    return EQUIVALENT.get((mutant.module, mutant.context, mutant.original, mutant.mutated))
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| module | mutants | killed | timeout | survived | not covered | equivalent | score | without equivalent |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        score = "-" if row["score"] is None else f"{row['score']:.1%}"
+        clean = "-" if row["score_without_equivalent"] is None else f"{row['score_without_equivalent']:.1%}"
+        lines.append(
+            f"| {row['module']} | {row['mutants']} | {row['killed']} | {row['timeout']} | {row['survived']} | "
+            f"{row['not_covered']} | {row['equivalent']} | {score} | {clean} |"
+        )
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--modules", nargs="+", default=list(TARGETS), choices=list(TARGETS), help="modules to mutate")
+    parser.add_argument("--max-mutants", type=int, default=None, help="a random sample of this many mutants per module")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sample")
+    parser.add_argument("--only-lines", default=None, help="only mutants starting on these lines (FIRST-LAST)")
+    parser.add_argument("--workers", type=int, default=1, help="mutants run side by side")
+    parser.add_argument("--max-test-seconds", type=float, default=60.0, help="tests longer than this (unmutated) are not run")
+    parser.add_argument("--budget", type=float, default=120.0, help="a mutant's tests: the fastest that fit in these seconds")
+    parser.add_argument("--timeout-factor", type=float, default=4.0, help="a mutant's limit: this times its tests' duration")
+    parser.add_argument("--timeout-extra", type=float, default=90.0, help="... plus these seconds (import and collection)")
+    parser.add_argument("--test-files", nargs="+", default=TEST_FILES, help="the test files whose tests may kill mutants")
+    parser.add_argument("--coverage", type=Path, default=None, help="reuse this coverage file (written by an earlier run)")
+    parser.add_argument(
+        "--output", type=Path, default=RESULTS, help="results file (JSON); a run continues its pending mutants"
+    )
+    parser.add_argument("--fresh", action="store_true", help="ignore the results of an earlier run in --output")
+    parser.add_argument("--report-only", action="store_true", help="print the table of --output and exit")
+    return parser.parse_args(argv)
+
+
+def load_previous(path: Path) -> dict[tuple[str, str, str, str, int], Mutant]:
+    if not path.exists():
+        return {}
+    data = json.loads(path.read_text())
+    previous = {}
+    for record in data.get("mutants", []):
+        if any(field.name not in record for field in dataclasses.fields(Mutant)):
+            continue  # written by another version of this script: run again
+        mutant = Mutant(**{field.name: record[field.name] for field in dataclasses.fields(Mutant)})
+        previous[(mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index)] = mutant
+    return previous
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    os.chdir(ROOT)
+    if args.report_only:
+        data = json.loads(args.output.read_text())
+        print(markdown(data["summary"]))
+        return 0
+    for heavy in ("torch", "numpy", "gymnasium", "stable_baselines3", "hypothesis", "mujoco"):
+        __import__(heavy)  # once here, not in every mutant's child
+    assert not any(name.startswith("sb3_tdmpc") for name in sys.modules), "the package must be imported by the children only"
+
+    previous = {} if args.fresh else load_previous(args.output)
+    mutants: list[Mutant] = []
+    for module in args.modules:
+        found = enumerate_mutants(module, TARGETS[module])
+        if args.only_lines:
+            first, last = (int(value) for value in args.only_lines.split("-"))
+            found = [mutant for mutant in found if first <= mutant.line <= last]
+        if args.max_mutants is not None and len(found) > args.max_mutants:
+            found = sorted(random.Random(args.seed).sample(found, args.max_mutants), key=lambda mutant: mutant.index)
+        for mutant in found:
+            done = previous.get((mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index))
+            mutants.append(done if done is not None and done.status not in ("pending", "error") else mutant)
+    print(f"{len(mutants)} mutants in {len(args.modules)} modules ({sum(m.status == 'pending' for m in mutants)} to run)")
+
+    coverage_path = args.coverage or args.output.with_name(args.output.stem + "_coverage.json")
+    if not coverage_path.exists():
+        files = {str(module_path(module)) for module in args.modules}
+        with tempfile.TemporaryDirectory() as scratch:
+            print(f"coverage of the unmutated tests ({len(args.test_files)} files)...", flush=True)
+            start = time.perf_counter()
+            run_coverage(args.test_files, files, coverage_path, Path(scratch) / "coverage.log")
+            print(f"  {time.perf_counter() - start:.0f} s", flush=True)
+    coverage = json.loads(coverage_path.read_text())
+
+    header = {"date": datetime.date.today().isoformat(), **machine_and_versions()}
+
+    def save() -> None:
+        write_results(args, mutants, coverage_path, header)
+
+    run_mutants(mutants, coverage, args, save)
+    save()
+    print(markdown(summary(mutants)))
+    return 0
+
+
+def write_results(args: argparse.Namespace, mutants: list[Mutant], coverage_path: Path, header: dict[str, Any]) -> None:
+    coverage = coverage_path.resolve()
+    data = {
+        "command": shlex.join(["python", "benchmarks/mutation.py", *sys.argv[1:]]),
+        **header,
+        "settings": {"budget_s": args.budget, "max_test_s": args.max_test_seconds, "workers": args.workers},
+        "coverage_file": str(coverage.relative_to(ROOT)) if coverage.is_relative_to(ROOT) else coverage.name,
+        "test_files": args.test_files,
+        "summary": summary(mutants),
+        "mutants": [{**dataclasses.asdict(mutant), "equivalent": equivalence(mutant)} for mutant in mutants],
+    }
+    temporary = args.output.with_suffix(".json.tmp")
+    temporary.write_text(json.dumps(data, indent=1))
+    temporary.replace(args.output)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
