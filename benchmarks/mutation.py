@@ -5,7 +5,8 @@ A mutant changes one thing in one target function: an arithmetic or comparison o
 constant, ``and``/``or``, a unary minus or ``not``, the test of an ``if`` (negated), or removes a call statement
 (``loss.backward()``, ``optimizer.step()``, ...). An unmutated run of the test files records which tests execute
 which lines of the target modules (and how long each takes); each mutant then runs the tests that execute its lines,
-fastest first, until one fails (killed) or all pass (survived). A mutant that no test executes is "not covered"; one
+those that killed the most mutants of its module first, then the fastest, until one fails (killed) or all pass
+(survived). A mutant that no test executes is "not covered"; one
 that runs past its time limit counts as killed ("timeout"). The mutated module is compiled from the mutated syntax
 tree in a forked child of this process (which has torch, SB3 and pytest imported, but not the package), so that
 nothing on disk changes and each mutant costs one pytest collection, not one interpreter start.
@@ -14,8 +15,9 @@ Prints the score per module and writes every result, with the survivors and the 
 (``EQUIVALENT``), to ``benchmarks/results/mutation.json``:
 
     python benchmarks/mutation.py
-    python benchmarks/mutation.py --modules sb3_tdmpc.common.distributional --max-mutants 20
-    python benchmarks/mutation.py --modules sb3_tdmpc.common.planner --only-lines 250-300 --report-only
+    python benchmarks/mutation.py --modules sb3_tdmpc.common.distributional --test-files tests/test_math.py
+    python benchmarks/mutation.py --add-tests tests/test_planner.py --rerun-survivors   # after new tests
+    python benchmarks/mutation.py --report-only
 
 Not part of the test suite: a full run takes hours on a 2-core machine (``--workers`` runs mutants side by side).
 """
@@ -190,7 +192,9 @@ class Mutant:
     context: str  # the source line where the mutant starts
     status: str = "pending"  # killed | survived | timeout | not covered | error
     tests_run: int = 0
+    killed_by: str | None = None  # the first test that failed
     seconds: float = 0.0
+    cpu_seconds: float = 0.0  # of the child, as its time limit counts them
 
 
 # ---------------------------------------------------------------------------------------------------------- mutants
@@ -497,7 +501,18 @@ def run_coverage(test_files: list[str], files: set[str], output: Path, log: Path
         raise SystemExit(f"mutation: the unmutated coverage run failed; see {log}")
 
 
-def start_mutant(mutant: Mutant, names: list[str] | None, tests: list[str]) -> int:
+class FirstFailure:
+    """pytest plugin of a mutant's child: writes the id of the first test that fails to ``path``."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def pytest_runtest_logreport(self, report: Any) -> None:
+        if report.failed and not os.path.exists(self.path):
+            Path(self.path).write_text(report.nodeid)
+
+
+def start_mutant(mutant: Mutant, names: list[str] | None, tests: list[str], failure_file: str) -> int:
     """Fork a child that runs ``tests`` against the mutant; its exit code is pytest's (0: the mutant survived)."""
     code = mutated_code(mutant, names)
     pid = os.fork()
@@ -509,7 +524,7 @@ def start_mutant(mutant: Mutant, names: list[str] | None, tests: list[str]) -> i
             path = str(module_path(mutant.module))
             sys.meta_path.insert(0, MutantFinder(mutant.module, code, path))
             linecache.checkcache(path)
-            rc = int(pytest.main([*tests, "-x", *PYTEST_OPTIONS]))
+            rc = int(pytest.main([*tests, "-x", *PYTEST_OPTIONS], plugins=[FirstFailure(failure_file)]))
         except BaseException:
             rc = 99
         finally:
@@ -517,15 +532,36 @@ def start_mutant(mutant: Mutant, names: list[str] | None, tests: list[str]) -> i
     return pid
 
 
+def cpu_seconds(pid: int) -> float:
+    """User and system CPU time of a running process and of its waited-for children (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return sum(int(value) for value in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
+def warm_up() -> None:
+    """The first calls of torch's CPU kernels and of an environment, once here instead of in every child."""
+    import gymnasium as gym
+    import torch as th
+
+    layer = th.nn.Linear(8, 8)
+    optimizer = th.optim.Adam(layer.parameters())
+    layer(th.randn(4, 8)).square().mean().backward()
+    optimizer.step()
+    gym.make("Pendulum-v1").reset(seed=0)
+
+
 # ------------------------------------------------------------------------------------------------------ scheduling
 
 
 def covering_tests(
-    mutant: Mutant, coverage: dict[str, dict[str, Any]], max_seconds: float, budget: float
+    mutant: Mutant, coverage: dict[str, dict[str, Any]], max_seconds: float, budget: float, kills: dict[str, int]
 ) -> list[tuple[str, float]]:
     """
-    The passing tests that execute a line of the mutant, fastest first, as many as fit in ``budget`` seconds (their
-    unmutated durations; at least one).
+    The passing tests that execute a line of the mutant, those that killed the most mutants of its module first, then
+    the fastest, as many as fit in ``budget`` seconds (their unmutated durations; at least one).
     """
     path = str(module_path(mutant.module))
     wanted = set(range(mutant.line, mutant.end_line + 1))
@@ -534,49 +570,64 @@ def covering_tests(
         if record["passed"] and record["seconds"] <= max_seconds and wanted & set(record["lines"].get(path, ())):
             found.append((nodeid, record["seconds"]))
     chosen: list[tuple[str, float]] = []
-    for nodeid, seconds in sorted(found, key=lambda pair: pair[1]):
+    for nodeid, seconds in sorted(found, key=lambda pair: (-kills.get(pair[0], 0), pair[1])):
         if chosen and sum(spent for _, spent in chosen) + seconds > budget:
-            break
+            continue
         chosen.append((nodeid, seconds))
     return chosen
 
 
 def run_mutants(mutants: list[Mutant], coverage: dict[str, Any], args: argparse.Namespace, save: Any) -> None:
-    """Run the pending mutants, ``args.workers`` at a time; ``save`` is called after each result."""
-    running: dict[int, tuple[Mutant, float, float]] = {}
+    """
+    Run the pending mutants, ``args.workers`` at a time; ``save`` is called after each result. A mutant's time limit is
+    in CPU seconds of its child (so that other work on the machine does not turn slow tests into timeouts), with a
+    wall-clock limit ten times as long for a child that waits instead of computing.
+    """
+    kills: dict[str, dict[str, int]] = {}
+    for mutant in mutants:
+        if mutant.killed_by:
+            kills.setdefault(mutant.module, {}).setdefault(mutant.killed_by, 0)
+            kills[mutant.module][mutant.killed_by] += 1
+    running: dict[int, tuple[Mutant, float, float, str]] = {}
     queue = [mutant for mutant in mutants if mutant.status == "pending"]
-    while queue or running:
-        while queue and len(running) < args.workers:
-            mutant = queue.pop(0)
-            tests = covering_tests(mutant, coverage, args.max_test_seconds, args.budget)
-            if not tests:
-                mutant.status = "not covered"
+    with tempfile.TemporaryDirectory() as scratch:
+        while queue or running:
+            while queue and len(running) < args.workers:
+                mutant = queue.pop(0)
+                tests = covering_tests(mutant, coverage, args.max_test_seconds, args.budget, kills.get(mutant.module, {}))
+                if not tests:
+                    mutant.status = "not covered"
+                    save()
+                    continue
+                mutant.tests_run = len(tests)
+                limit = args.timeout_factor * sum(seconds for _, seconds in tests) + args.timeout_extra
+                failure_file = os.path.join(scratch, f"{mutant.module}.{mutant.index}")
+                pid = start_mutant(mutant, TARGETS[mutant.module], [nodeid for nodeid, _ in tests], failure_file)
+                running[pid] = (mutant, time.perf_counter(), limit, failure_file)
+            time.sleep(0.5)
+            for pid, (mutant, started, limit, failure_file) in list(running.items()):
+                spent = cpu_seconds(pid)
+                done, status = os.waitpid(pid, os.WNOHANG)
+                elapsed = time.perf_counter() - started
+                if done == 0 and spent < limit and elapsed < 10 * limit:
+                    continue
+                if done == 0:
+                    os.killpg(pid, signal.SIGKILL)
+                    os.waitpid(pid, 0)
+                    mutant.status = "timeout"
+                else:
+                    code = os.waitstatus_to_exitcode(status)
+                    mutant.status = {0: "survived", 1: "killed", 99: "error"}.get(code, "killed")
+                if os.path.exists(failure_file):
+                    mutant.killed_by = Path(failure_file).read_text()
+                    counts = kills.setdefault(mutant.module, {})
+                    counts[mutant.killed_by] = counts.get(mutant.killed_by, 0) + 1
+                mutant.seconds = round(elapsed, 2)
+                mutant.cpu_seconds = round(spent, 2)
+                del running[pid]
+                where = f"{mutant.module}:{mutant.line}:{mutant.column}"
+                print(f"{mutant.status:>11}  {where}  {mutant.original}  ->  {mutant.mutated}", flush=True)
                 save()
-                continue
-            mutant.tests_run = len(tests)
-            limit = args.timeout_factor * sum(seconds for _, seconds in tests) + args.timeout_extra
-            pid = start_mutant(mutant, TARGETS[mutant.module], [nodeid for nodeid, _ in tests])
-            running[pid] = (mutant, time.perf_counter(), limit)
-        time.sleep(0.05)
-        for pid, (mutant, started, limit) in list(running.items()):
-            done, status = os.waitpid(pid, os.WNOHANG)
-            elapsed = time.perf_counter() - started
-            if done == 0 and elapsed < limit:
-                continue
-            if done == 0:
-                os.killpg(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-                mutant.status = "timeout"
-            else:
-                code = os.waitstatus_to_exitcode(status)
-                mutant.status = {0: "survived", 1: "killed", 99: "error"}.get(code, "killed")
-            mutant.seconds = round(elapsed, 2)
-            del running[pid]
-            print(
-                f"{mutant.status:>11}  {mutant.module}:{mutant.line}:{mutant.column}  {mutant.original}  ->  {mutant.mutated}",
-                flush=True,
-            )
-            save()
 
 
 # ------------------------------------------------------------------------------------------------------- reporting
@@ -630,20 +681,32 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--modules", nargs="+", default=list(TARGETS), choices=list(TARGETS), help="modules to mutate")
     parser.add_argument("--max-mutants", type=int, default=None, help="a random sample of this many mutants per module")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sample")
-    parser.add_argument("--only-lines", default=None, help="only mutants starting on these lines (FIRST-LAST)")
+    parser.add_argument("--only-lines", default=None, help="only mutants starting on these lines (FIRST-LAST,LINE,...)")
     parser.add_argument("--workers", type=int, default=1, help="mutants run side by side")
     parser.add_argument("--max-test-seconds", type=float, default=60.0, help="tests longer than this (unmutated) are not run")
-    parser.add_argument("--budget", type=float, default=120.0, help="a mutant's tests: the fastest that fit in these seconds")
-    parser.add_argument("--timeout-factor", type=float, default=4.0, help="a mutant's limit: this times its tests' duration")
+    parser.add_argument("--budget", type=float, default=60.0, help="a mutant's tests: the fastest that fit in these seconds")
+    parser.add_argument(
+        "--timeout-factor", type=float, default=4.0, help="a mutant's CPU-time limit: this times its tests' duration"
+    )
     parser.add_argument("--timeout-extra", type=float, default=90.0, help="... plus these seconds (import and collection)")
     parser.add_argument("--test-files", nargs="+", default=TEST_FILES, help="the test files whose tests may kill mutants")
     parser.add_argument("--coverage", type=Path, default=None, help="reuse this coverage file (written by an earlier run)")
     parser.add_argument(
         "--output", type=Path, default=RESULTS, help="results file (JSON); a run continues its pending mutants"
     )
+    parser.add_argument("--add-tests", nargs="+", default=[], help="tests (ids or files) written since the coverage file")
+    parser.add_argument("--rerun-survivors", action="store_true", help="run the survived and not covered mutants again")
     parser.add_argument("--fresh", action="store_true", help="ignore the results of an earlier run in --output")
     parser.add_argument("--report-only", action="store_true", help="print the table of --output and exit")
     return parser.parse_args(argv)
+
+
+def earlier_commands(path: Path, fresh: bool) -> list[str]:
+    """The commands of the runs that wrote the results file before this one (none with ``--fresh``)."""
+    if fresh or not path.exists():
+        return []
+    data = json.loads(path.read_text())
+    return [*data.get("earlier_commands", []), data["command"]]
 
 
 def load_previous(path: Path) -> dict[tuple[str, str, str, str, int], Mutant]:
@@ -668,6 +731,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for heavy in ("torch", "numpy", "gymnasium", "stable_baselines3", "hypothesis", "mujoco"):
         __import__(heavy)  # once here, not in every mutant's child
+    warm_up()
     assert not any(name.startswith("sb3_tdmpc") for name in sys.modules), "the package must be imported by the children only"
 
     previous = {} if args.fresh else load_previous(args.output)
@@ -675,26 +739,36 @@ def main(argv: list[str] | None = None) -> int:
     for module in args.modules:
         found = enumerate_mutants(module, TARGETS[module])
         if args.only_lines:
-            first, last = (int(value) for value in args.only_lines.split("-"))
-            found = [mutant for mutant in found if first <= mutant.line <= last]
+            ranges = [[int(value) for value in part.split("-")] for part in args.only_lines.split(",")]
+            found = [mutant for mutant in found if any(span[0] <= mutant.line <= span[-1] for span in ranges)]
         if args.max_mutants is not None and len(found) > args.max_mutants:
             found = sorted(random.Random(args.seed).sample(found, args.max_mutants), key=lambda mutant: mutant.index)
         for mutant in found:
             done = previous.get((mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index))
-            mutants.append(done if done is not None and done.status not in ("pending", "error") else mutant)
+            rerun = ("pending", "error", "survived", "not covered") if args.rerun_survivors else ("pending", "error")
+            mutants.append(done if done is not None and done.status not in rerun else mutant)
     print(f"{len(mutants)} mutants in {len(args.modules)} modules ({sum(m.status == 'pending' for m in mutants)} to run)")
 
     coverage_path = args.coverage or args.output.with_name(args.output.stem + "_coverage.json")
-    if not coverage_path.exists():
-        files = {str(module_path(module)) for module in args.modules}
-        with tempfile.TemporaryDirectory() as scratch:
+    files = {str(module_path(module)) for module in TARGETS}
+    with tempfile.TemporaryDirectory() as scratch:
+        if not coverage_path.exists():
             print(f"coverage of the unmutated tests ({len(args.test_files)} files)...", flush=True)
             start = time.perf_counter()
             run_coverage(args.test_files, files, coverage_path, Path(scratch) / "coverage.log")
             print(f"  {time.perf_counter() - start:.0f} s", flush=True)
+        if args.add_tests:
+            print(f"coverage of {len(args.add_tests)} added tests...", flush=True)
+            added = Path(scratch) / "added.json"
+            run_coverage(args.add_tests, files, added, Path(scratch) / "added.log")
+            merged = {**json.loads(coverage_path.read_text()), **json.loads(added.read_text())}
+            coverage_path.write_text(json.dumps(merged))
     coverage = json.loads(coverage_path.read_text())
 
-    header = {"date": datetime.date.today().isoformat(), **machine_and_versions()}
+    command = shlex.join(["python", "benchmarks/mutation.py", *sys.argv[1:]])
+    earlier = [line for line in earlier_commands(args.output, args.fresh) if line != command]
+    header = {"command": command, "earlier_commands": earlier, "date": datetime.date.today().isoformat()}
+    header |= machine_and_versions()
 
     def save() -> None:
         write_results(args, mutants, coverage_path, header)
@@ -708,7 +782,6 @@ def main(argv: list[str] | None = None) -> int:
 def write_results(args: argparse.Namespace, mutants: list[Mutant], coverage_path: Path, header: dict[str, Any]) -> None:
     coverage = coverage_path.resolve()
     data = {
-        "command": shlex.join(["python", "benchmarks/mutation.py", *sys.argv[1:]]),
         **header,
         "settings": {"budget_s": args.budget, "max_test_s": args.max_test_seconds, "workers": args.workers},
         "coverage_file": str(coverage.relative_to(ROOT)) if coverage.is_relative_to(ROOT) else coverage.name,

@@ -111,7 +111,8 @@ def commands(record: Json) -> list[str]:
     """The commands a record holds: those that trained the models it evaluates, its own, the one that reported it."""
     command = record.get("command_line") or record.get("command")
     own = [learning_command(command)] if isinstance(command, dict) else [command] if command else []
-    return [*record.get("training_commands", []), *own, *filter(None, [record.get("report_command")])]
+    earlier = record.get("earlier_commands", [])  # the runs that a file's last command continued
+    return [*record.get("training_commands", []), *earlier, *own, *filter(None, [record.get("report_command")])]
 
 
 def machine_text(record: Json) -> str:
@@ -604,6 +605,55 @@ def fault_soak_page(name: str, result: Json) -> list[str]:
     ]
 
 
+def mutation_page(name: str, result: Json) -> list[str]:
+    """benchmarks/mutation.py: the mutation score per module, then every mutant no test killed."""
+    rows = []
+    for row in result["summary"]:
+        score = "" if row["score"] is None else f"{row['score']:.1%}"
+        without = "" if row["score_without_equivalent"] is None else f"{row['score_without_equivalent']:.1%}"
+        counts = [str(row[key]) for key in ("mutants", "killed", "timeout", "survived", "not_covered", "equivalent")]
+        rows.append([f"``{row['module']}``", *counts, str(row["pending"]), score, without])
+    survivors = [
+        [
+            f"``{mutant['module'].removeprefix('sb3_tdmpc.')}:{mutant['line']}``",
+            f"``{mutant['function']}``",
+            f"``{mutant['original']}`` → ``{mutant['mutated']}``",
+            mutant["status"],
+            mutant["equivalent"] or "",
+        ]
+        for mutant in result["mutants"]
+        if mutant["status"] in ("survived", "not covered")
+    ]
+    settings = result["settings"]
+    return [
+        *provenance(result),
+        f"Each mutant ran the tests that execute its lines, those that killed the most mutants of its module first, "
+        f"at most {number(settings['budget_s'])} s of them (their unmutated durations; tests over "
+        f"{number(settings['max_test_s'])} s left out), from "
+        + ", ".join(f"``{path}``" for path in result["test_files"])
+        + ".",
+        "",
+        *list_table(
+            [
+                "module",
+                "mutants",
+                "killed",
+                "timeout",
+                "survived",
+                "not covered",
+                "equivalent",
+                "not run yet",
+                "score",
+                "score without equivalent",
+            ],
+            rows,
+        ),
+        "The mutants that no test killed, with the reason of those that change no behaviour:",
+        "",
+        *list_table(["where", "function", "mutant", "status", "equivalent because"], survivors),
+    ]
+
+
 # The table (and plot) of each kind of results file, by the start of its name.
 PAGES: dict[str, Callable[[str, Json], list[str]]] = {
     "learning_": learning_page,
@@ -615,6 +665,7 @@ PAGES: dict[str, Callable[[str, Json], list[str]]] = {
     "adaptation_": adaptation_page,
     "compare_": compare_page,
     "fault_soak_": fault_soak_page,
+    "mutation": mutation_page,
 }
 PLOTS: dict[str, Callable[[Json, Path], None]] = {
     "learning_": plot_learning,

@@ -296,6 +296,11 @@ def cut(command: str, output: Path) -> list[str] | None:
         return set_flag(tokens, "--output", str(output / "adaptation.json"))
     if module == "benchmarks/replication.py":
         return cut_replication(tokens, output)
+    if module == "benchmarks/mutation.py":  # one mutant of symlog against one test
+        cuts = {"--modules": "sb3_tdmpc.common.distributional", "--only-lines": "14", "--output": str(output / "mutation.json")}
+        for flag, value in cuts.items():
+            tokens = set_flag(tokens, flag, value)
+        return set_flag(tokens, "--test-files", "tests/test_math.py::test_symlog_symexp_inverse")
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
             tokens = set_flag(tokens, flag, value)

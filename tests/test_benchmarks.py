@@ -337,3 +337,27 @@ def test_replication_passes_the_ray_flags_to_compare_instead_of_jobs():
     assert compare.parse_args(argv).gpus_per_run == 0.5  # compare accepts what the benchmark passes
     local = replication.compare_argv(replication.parse_args(["--tasks", "cup-catch", "--jobs", "3"]), "cup-catch")
     assert "--ray-address" not in local and local[local.index("--jobs") + 1] == "3"
+
+
+def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_survivors(tmp_path):
+    """benchmarks/mutation.py on two lines of two_hot and symlog, against tests/test_math.py."""
+    output = tmp_path / "mutation.json"
+    command = [sys.executable, "benchmarks/mutation.py", "--modules", "sb3_tdmpc.common.distributional"]
+    tests = [f"tests/test_math.py::test_{name}" for name in ("symlog_symexp_inverse", "two_hot_expectation_and_clamping")]
+    command += ["--test-files", *tests, "--only-lines", "14,41", "--output", str(output)]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    data = json.loads(output.read_text())
+    by_text = {(mutant["line"], mutant["original"], mutant["mutated"]): mutant for mutant in data["mutants"]}
+    # symlog's sign(x) * log1p(|x|) with / instead of *: test_math's symlog tests fail
+    assert by_text[(14, "th.sign(x) * th.log1p(th.abs(x))", "th.sign(x) / th.log1p(th.abs(x))")]["status"] == "killed"
+    # two_hot's clamp of the lower bin: 0 -> 1 is caught, the other three change nothing and say why
+    assert by_text[(41, "0", "1")]["status"] == "killed"
+    for original, mutated in (("num_bins - 1", "num_bins + 1"), ("1", "2"), ("0.0", "1.0")):
+        mutant = by_text[(41, original, mutated)]
+        assert mutant["status"] == "survived" and mutant["equivalent"], mutant
+    (row,) = data["summary"]
+    assert row["mutants"] == len(data["mutants"]) == row["killed"] + row["survived"] == 5
+    assert row["equivalent"] == 3 and row["score"] == 0.4 and row["score_without_equivalent"] == 1.0
+    assert data["machine"]["cpus"] == os.cpu_count() and data["versions"]["sb3_tdmpc"]
+    assert "| sb3_tdmpc.common.distributional | 5 | 2 |" in result.stdout

@@ -132,3 +132,46 @@ def test_horizon_and_min_std_given_per_call():
     assert th.all(result.std >= 0.4) and th.allclose(result.std, th.full_like(result.std, 0.4))
     with pytest.raises(ValueError, match="horizon=5"):
         plan(model, th.zeros(3, 4), warm_start, config, False, horizon=5)
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        (dict(horizon=0), "horizon=0 and iterations=6 must both be >= 1"),
+        (dict(iterations=0), "horizon=3 and iterations=0 must both be >= 1"),
+        (dict(num_pi_trajs=-1), "num_pi_trajs=-1 must be in [0, num_samples=512)"),
+        (dict(num_pi_trajs=512), "num_pi_trajs=512 must be in [0, num_samples=512)"),
+        (dict(num_elites=0), "num_elites=0 must be between 1 and num_samples=512"),
+        (dict(num_elites=513), "num_elites=513 must be between 1 and num_samples=512"),
+        (dict(temperature=0.0), "temperature=0.0 must be > 0"),
+        (dict(min_std=0.0), "Need 0 < min_std (0.0) <= max_std (2.0)"),
+        (dict(min_std=2.5), "Need 0 < min_std (2.5) <= max_std (2.0)"),
+        (dict(momentum=1.0), "momentum=1.0 must be in [0, 1)"),
+        (dict(momentum=-0.1), "momentum=-0.1 must be in [0, 1)"),
+        (dict(task_discounts=()), "need one discount in (0, 1] per task"),
+        (dict(task_discounts=(0.9, 0.0)), "need one discount in (0, 1] per task"),
+        (dict(task_discounts=(1.5,)), "need one discount in (0, 1] per task"),
+        (dict(task_episodic=()), "task_episodic=(): need one flag per task"),
+        (dict(planner="cma"), "planner='cma': choose one of"),
+    ],
+)
+def test_impossible_planner_settings_are_refused(setting, message):
+    with pytest.raises(ValueError) as error:
+        MPPIConfig(**setting)
+    assert message in str(error.value)
+
+
+def test_the_edges_of_the_planner_settings_are_accepted():
+    config = MPPIConfig(
+        horizon=1,
+        iterations=1,
+        num_pi_trajs=0,
+        num_elites=512,
+        min_std=2.0,
+        max_std=2.0,
+        momentum=0.0,
+        task_discounts=[1, 0.5],
+        task_episodic=[1, 0],
+    )
+    assert (config.task_discounts, config.task_episodic) == ((1.0, 0.5), (True, False))
+    assert MPPIConfig(num_pi_trajs=511, num_elites=1, momentum=0.99).num_pi_trajs == 511
