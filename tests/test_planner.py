@@ -5,7 +5,7 @@ import torch as th
 import torch.nn.functional as F
 
 from sb3_tdmpc import TDMPC2
-from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
+from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan, rollout_return
 from tests.conftest import small_kwargs
 from tests.test_math import QuadraticRewardModel
 
@@ -13,18 +13,21 @@ GOAL = th.tensor([0.5, -0.3])
 
 
 def first_iteration_elites(
-    model: QuadraticRewardModel, config: MPPIConfig, n_envs: int, seed: int
+    model: QuadraticRewardModel, config: MPPIConfig, n_envs: int, seed: int, discount: th.Tensor | None = None
 ) -> tuple[th.Tensor, th.Tensor]:
     """
     The elites of the first iteration of :func:`plan` from a zero warm start without policy-prior sequences, rebuilt from
     the same random stream (the quadratic model draws no random numbers itself).
 
+    :param discount: each env's discount (n_envs,), as :func:`plan` takes it; None: the config's
     :return: elite sequences (H, n_envs, num_elites, A) and their values (n_envs, num_elites), best first
     """
     assert config.num_pi_trajs == 0
     shape = (config.horizon, n_envs, config.num_samples, model.action_dim)
     sampled = (config.max_std * th.randn(shape, generator=th.Generator().manual_seed(seed))).clamp(-1, 1)
-    value = estimate_value(model, th.zeros(n_envs, 1, 4), sampled, config).view(n_envs, config.num_samples)
+    env_discount = None if discount is None else discount.view(n_envs, 1, 1)
+    value = estimate_value(model, th.zeros(n_envs, 1, 4), sampled, config, discount=env_discount)
+    value = value.view(n_envs, config.num_samples)
     elite_value, elite_index = value.topk(config.num_elites, dim=1)
     elites = sampled.gather(2, elite_index[None, :, :, None].expand(config.horizon, -1, -1, model.action_dim))
     return elites, elite_value
@@ -175,3 +178,49 @@ def test_the_edges_of_the_planner_settings_are_accepted():
     )
     assert (config.task_discounts, config.task_episodic) == ((1.0, 0.5), (True, False))
     assert MPPIConfig(num_pi_trajs=511, num_elites=1, momentum=0.99).num_pi_trajs == 511
+
+
+class TerminationLogitModel(QuadraticRewardModel):
+    """Reward -(a - goal)^2, a terminal value of 100, and a fixed termination logit per sequence (the latent's first entry)."""
+
+    def terminal_value(self, z, generator=None):
+        return th.full((*z.shape[:-1], 1), 100.0)
+
+    def termination(self, z):
+        return z[..., :1]
+
+
+def test_a_sequence_ends_where_the_termination_probability_exceeds_one_half():
+    """As the official planner: terminated where sigmoid(logit) > 0.5, and then no terminal value."""
+    config = MPPIConfig(horizon=2, discount=0.5, episodic=True)
+    logits = th.tensor([-0.01, 0.0, 0.5, 30.0])
+    z = F.pad(logits[:, None], (0, 3))  # (4 sequences, latent 4)
+    actions = GOAL.expand(2, 4, 2).clone()  # reward 0 at every step
+    _, alive, _ = rollout_return(TerminationLogitModel(GOAL), z, actions, config)
+    th.testing.assert_close(alive[:, 0], th.tensor([1.0, 1.0, 0.0, 0.0]))
+    values = estimate_value(TerminationLogitModel(GOAL), z, actions, config)
+    th.testing.assert_close(values[:, 0], th.tensor([25.0, 25.0, 0.0, 0.0]))  # 0.5^2 * 100 while alive
+
+
+class FinalActionValueModel(QuadraticRewardModel):
+    """The latent is the last action (padded): a terminal value of 10 * a_H[0] pulls the last action off the goal."""
+
+    def next(self, z, a):
+        return F.pad(a, (0, 2))
+
+    def terminal_value(self, z, generator=None):
+        return 10 * z[..., :1]
+
+
+@pytest.mark.parametrize("per_env_discount", [False, True])
+def test_plans_score_their_sequences_as_estimate_value(per_env_discount):
+    """Rewards discounted per step and the terminal value by discount ** horizon, as estimate_value computes them."""
+    config = MPPIConfig(horizon=3, iterations=1, num_samples=64, num_elites=8, num_pi_trajs=0, temperature=0.5, discount=0.5)
+    discount = th.tensor([0.5, 0.9, 0.99]) if per_env_discount else None
+    model = FinalActionValueModel(GOAL)
+    elites, elite_value = first_iteration_elites(model, config, n_envs=3, seed=1, discount=discount)
+    weight = F.softmax(config.temperature * elite_value, dim=1)[None, :, :, None]
+    expected = (weight * elites).sum(dim=2)  # (H, n_envs, A)
+    result = plan(model, th.zeros(3, 4), th.zeros(3, 3, 2), config, False, th.Generator().manual_seed(1), discount=discount)
+    th.testing.assert_close(result.mean, expected[0], rtol=0, atol=1e-5)
+    th.testing.assert_close(result.warm_start_mean[:, :-1], expected[1:].transpose(0, 1), rtol=0, atol=1e-5)
