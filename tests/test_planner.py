@@ -224,3 +224,21 @@ def test_plans_score_their_sequences_as_estimate_value(per_env_discount):
     result = plan(model, th.zeros(3, 4), th.zeros(3, 3, 2), config, False, th.Generator().manual_seed(1), discount=discount)
     th.testing.assert_close(result.mean, expected[0], rtol=0, atol=1e-5)
     th.testing.assert_close(result.warm_start_mean[:, :-1], expected[1:].transpose(0, 1), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "per_call, message",
+    [
+        (dict(horizon=0), "horizon=0 must be between 1 and the warm start's 3 steps"),
+        (dict(horizon=4), "horizon=4 must be between 1 and the warm start's 3 steps"),
+        (dict(min_std=0.0), "Need 0 < min_std (0.0) <= max_std (2.0)"),
+        (dict(min_std=2.5), "Need 0 < min_std (2.5) <= max_std (2.0)"),
+    ],
+)
+def test_impossible_per_call_horizon_and_std_floor_are_refused(per_call, message):
+    with pytest.raises(ValueError) as error:
+        plan(QuadraticRewardModel(GOAL), th.zeros(1, 4), th.zeros(1, 3, 2), MPPIConfig(num_pi_trajs=0), False, **per_call)
+    assert message in str(error.value)
+    # the edges plan
+    for edge in (dict(horizon=1), dict(horizon=3), dict(min_std=2.0), dict(min_std=th.tensor(0.0))):
+        plan(QuadraticRewardModel(GOAL), th.zeros(1, 4), th.zeros(1, 3, 2), MPPIConfig(num_pi_trajs=0), False, **edge)
