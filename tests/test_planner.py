@@ -242,3 +242,20 @@ def test_impossible_per_call_horizon_and_std_floor_are_refused(per_call, message
     # the edges plan
     for edge in (dict(horizon=1), dict(horizon=3), dict(min_std=2.0), dict(min_std=th.tensor(0.0))):
         plan(QuadraticRewardModel(GOAL), th.zeros(1, 4), th.zeros(1, 3, 2), MPPIConfig(num_pi_trajs=0), False, **edge)
+
+
+class GoalPolicyModel(QuadraticRewardModel):
+    """The policy prior proposes the goal itself."""
+
+    def policy_action(self, z, generator=None):
+        return self.goal.expand(*z.shape[:-1], self.action_dim)
+
+
+@pytest.mark.parametrize("num_pi_trajs", [1, 3])
+def test_a_policy_prior_sequence_is_planned_beside_the_samples(num_pi_trajs):
+    """One sampled sequence near 0 beside the prior's (the goal at every step): the prior's is the elite."""
+    sizes = dict(num_samples=num_pi_trajs + 1, num_elites=1, num_pi_trajs=num_pi_trajs)
+    config = MPPIConfig(horizon=2, iterations=1, min_std=0.05, max_std=0.05, **sizes)
+    result = plan(GoalPolicyModel(GOAL), th.zeros(2, 4), th.zeros(2, 2, 2), config, False, th.Generator().manual_seed(0))
+    th.testing.assert_close(result.action, GOAL.expand(2, 2))
+    th.testing.assert_close(result.warm_start_mean[:, 0], GOAL.expand(2, 2))
