@@ -141,6 +141,15 @@ EQUIVALENT: dict[tuple[str, str, str, str], str] = {
     ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "1", "2"): (
         "a position of num_bins - 1 then puts weight 0 on bin num_bins - 2 and 1 on the last bin: the same target"
     ),
+    (
+        "sb3_tdmpc.common.planner",
+        "action = action + std[0] * randn(n_envs, action_dim)",
+        "action + std[0] * randn(n_envs, action_dim)",
+        "action - std[0] * randn(n_envs, action_dim)",
+    ): ("the exploration noise is a standard normal draw, whose negation has the same distribution"),
+    ("sb3_tdmpc.common.planner", "if t < horizon - 1:", "t < horizon - 1", "t <= horizon - 1"): (
+        "one more dynamics step of the policy-prior rollout, whose latent is never read"
+    ),
     ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "0.0", "1.0"): (
         "only a NaN target reaches it, whose weights are NaN at any index: the loss is NaN and the update raises either way"
     ),
@@ -697,7 +706,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--add-tests", nargs="+", default=[], help="tests (ids or files) written since the coverage file")
     parser.add_argument("--rerun-survivors", action="store_true", help="run the survived and not covered mutants again")
     parser.add_argument("--fresh", action="store_true", help="ignore the results of an earlier run in --output")
-    parser.add_argument("--report-only", action="store_true", help="print the table of --output and exit")
+    parser.add_argument(
+        "--report-only", action="store_true", help="update the equivalent mutants of --output, print its table"
+    )
     return parser.parse_args(argv)
 
 
@@ -726,7 +737,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     os.chdir(ROOT)
     if args.report_only:
+        # the judgements of EQUIVALENT as they stand now, written into the file, and its table
         data = json.loads(args.output.read_text())
+        mutants = [
+            Mutant(**{field.name: record[field.name] for field in dataclasses.fields(Mutant)}) for record in data["mutants"]
+        ]
+        data["summary"] = summary(mutants)
+        for record, mutant in zip(data["mutants"], mutants, strict=True):
+            record["equivalent"] = equivalence(mutant)
+        args.output.write_text(json.dumps(data, indent=1))
         print(markdown(data["summary"]))
         return 0
     for heavy in ("torch", "numpy", "gymnasium", "stable_baselines3", "hypothesis", "mujoco"):

@@ -259,3 +259,17 @@ def test_a_policy_prior_sequence_is_planned_beside_the_samples(num_pi_trajs):
     result = plan(GoalPolicyModel(GOAL), th.zeros(2, 4), th.zeros(2, 2, 2), config, False, th.Generator().manual_seed(0))
     th.testing.assert_close(result.action, GOAL.expand(2, 2))
     th.testing.assert_close(result.warm_start_mean[:, 0], GOAL.expand(2, 2))
+
+
+class NaNRewardModel(QuadraticRewardModel):
+    """Reward 0.5, except NaN where the first action entry is positive (a diverged model on part of the action space)."""
+
+    def predicted_reward(self, z, a):
+        return th.where(a[..., :1] > 0, th.nan, 0.5)
+
+
+def test_sequences_of_nan_value_count_as_zero():
+    """As the official planner (nan_to_num(0)): a NaN-valued sequence ranks below every sequence of positive value."""
+    config = MPPIConfig(horizon=1, iterations=1, num_samples=64, num_elites=1, num_pi_trajs=0)
+    result = plan(NaNRewardModel(GOAL), th.zeros(8, 4), th.zeros(8, 1, 2), config, False, th.Generator().manual_seed(0))
+    assert th.all(result.action[:, 0] <= 0) and th.all(th.isfinite(result.mean))
