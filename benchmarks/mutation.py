@@ -766,7 +766,10 @@ def main(argv: list[str] | None = None) -> int:
             done = previous.get((mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index))
             rerun = ("pending", "error", "survived", "not covered") if args.rerun_survivors else ("pending", "error")
             mutants.append(done if done is not None and done.status not in rerun else mutant)
-    print(f"{len(mutants)} mutants in {len(args.modules)} modules ({sum(m.status == 'pending' for m in mutants)} to run)")
+    to_run = [mutant for mutant in mutants if mutant.status == "pending"]
+    print(f"{len(mutants)} mutants in {len(args.modules)} modules ({len(to_run)} to run)")
+    kept = [mutant for mutant in previous.values() if mutant.module not in args.modules]  # other modules' results stay
+    mutants = sorted(mutants + kept, key=lambda mutant: (list(TARGETS).index(mutant.module), mutant.index))
 
     coverage_path = args.coverage or args.output.with_name(args.output.stem + "_coverage.json")
     files = {str(module_path(module)) for module in TARGETS}
