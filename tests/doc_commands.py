@@ -294,18 +294,25 @@ def cut(command: str, output: Path) -> list[str] | None:
         for flag, value in cuts.items():
             tokens = set_flag(tokens, flag, value)
         return set_flag(tokens, "--output", str(output / "adaptation.json"))
-    if module == "benchmarks/replication.py":
-        return cut_replication(tokens, output)
-    if module == "benchmarks/mutation.py":  # one mutant of symlog against one test
-        cuts = {"--modules": "sb3_tdmpc.common.distributional", "--only-lines": "14", "--output": str(output / "mutation.json")}
-        for flag, value in cuts.items():
-            tokens = set_flag(tokens, flag, value)
-        return set_flag(tokens, "--test-files", "tests/test_math.py::test_symlog_symexp_inverse")
+    if module in ("benchmarks/replication.py", "benchmarks/mutation.py"):
+        return (cut_replication if module == "benchmarks/replication.py" else cut_mutation)(tokens, output)
     if module == "benchmarks/speed.py":
         for flag, value in {"--sizes": "1", "--repeats": "1", "--learn-steps": "1"}.items():
             tokens = set_flag(tokens, flag, value)
         return set_flag(tokens, "--output", str(output / "speed_{device}.json"))
     raise AssertionError(f"command not covered by the cuts of tests/doc_commands.py: {command}")
+
+
+def cut_mutation(tokens: list[str], output: Path) -> list[str]:
+    """benchmarks/mutation.py: one mutant of symlog, against one test."""
+    cuts = {
+        "--modules": "sb3_tdmpc.common.distributional",
+        "--only-lines": "14",
+        "--test-files": "tests/test_math.py::test_symlog_symexp_inverse",
+    }
+    for flag, value in cuts.items():
+        tokens = set_flag(tokens, flag, value)
+    return set_flag(tokens, "--output", str(output / "mutation.json"))
 
 
 def cut_python(block: str, cuts: dict[str, str]) -> str:
