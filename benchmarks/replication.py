@@ -172,6 +172,11 @@ def values_at_published_steps(curves: compare.Curves, steps: list[int], episode_
     return values
 
 
+def json_values(values: np.ndarray) -> list:
+    """:return: ``values`` as nested lists, None where NaN (a point a run has not reached), as strict JSON holds it"""
+    return [json_values(row) for row in values] if values.ndim > 1 else [None if np.isnan(v) else float(v) for v in values]
+
+
 def published_steps(paper: compare.Curves, budget: int) -> list[int]:
     """:return: the published evaluation points after step 0 and up to ``budget``"""
     return [int(step) for step in paper.timesteps if 0 < step <= budget]
@@ -191,8 +196,8 @@ def task_report(args: argparse.Namespace, task: str, runs: dict[str, list[Path]]
     report: dict = {"paper": {}, "ours": {}, "runs": {}}
     for algo, paths in runs.items():
         scales = [axis.run_scale(repeat) for repeat in action_repeats[algo]]
-        curves = compare.load_curves(algo, paths, "reward", scales)
-        report["ours"][algo] = {"steps": curves.timesteps.tolist(), "per_seed": curves.scores.tolist()}
+        curves = compare.load_curves(algo, paths, "reward", scales, pad=True)
+        report["ours"][algo] = {"steps": curves.timesteps.tolist(), "per_seed": json_values(curves.scores)}
         report["runs"][algo] = [compare.portable_path(path, Path(args.log_folder)) for path in paths]
     for paper_algo in dict.fromkeys([PAPER_CURVES[args.algo], *args.baselines]):
         paper = compare.load_paper_curves(paper_dir, paper_algo, task, "reward", axis.paper_scale(paper_algo))
@@ -209,17 +214,17 @@ def task_report(args: argparse.Namespace, task: str, runs: dict[str, list[Path]]
     authors = compare.values_at(main_paper, np.array(steps, dtype=float)) if steps else np.empty((0, 0))
     report["authors_at_published_steps"] = authors.tolist()
     for algo in runs:
-        curves = compare.Curves(algo, np.array(report["ours"][algo]["steps"]), np.array(report["ours"][algo]["per_seed"]))
+        per_seed = np.array(report["ours"][algo]["per_seed"], dtype=float)
+        curves = compare.Curves(algo, np.array(report["ours"][algo]["steps"]), per_seed)
         repeat = max(action_repeats[algo])
         episode_steps = DMC_SIMULATOR_STEPS / repeat * axis.run_scale(repeat)
         ours = values_at_published_steps(curves, steps, episode_steps)
-        report["ours"][algo]["at_published_steps"] = ours.tolist()
+        report["ours"][algo]["at_published_steps"] = json_values(ours)
         if algo == args.algo:
-            # None where a run has not reached the point
-            means = ours.mean(axis=0)
+            # the mean over the runs that reached the point; None where none has
             within[algo] = [
-                None if np.isnan(mean) else bool(authors[:, i].min() <= mean <= authors[:, i].max())
-                for i, mean in enumerate(means)
+                None if np.isnan(column).all() else bool(authors[:, i].min() <= np.nanmean(column) <= authors[:, i].max())
+                for i, column in enumerate(ours.T)
             ]
     report["mean_within_authors_seeds"] = within
     return report
@@ -243,10 +248,11 @@ def aggregate(reports: dict[str, dict], sources: list[str]) -> dict:
                 if source == "paper":
                     values = np.array(report["authors_at_published_steps"])[:, index]
                 else:
-                    values = np.array(report["ours"][source.split(":", 1)[1]]["at_published_steps"])[:, index]
+                    values = np.array(report["ours"][source.split(":", 1)[1]]["at_published_steps"], dtype=float)[:, index]
                 per_task.append(values[~np.isnan(values)] / MAX_RETURN)
             if any(values.size == 0 for values in per_task):
-                continue  # not reached on every task
+                result[str(step)][source] = None  # a task where no run reached the step
+                continue
             lower, upper = stratified_bootstrap_ci(per_task)
             result[str(step)][source] = {"iqm": iqm(np.concatenate(per_task)), "ci": [lower, upper]}
     return result
@@ -264,7 +270,7 @@ def print_tables(args: argparse.Namespace, reports: dict[str, dict], aggregated:
         for index, step in enumerate(report["steps"]):
             cells = []
             for algo in algos:
-                values = np.array(report["ours"][algo]["at_published_steps"])[:, index]
+                values = np.array(report["ours"][algo]["at_published_steps"], dtype=float)[:, index]
                 values = values[~np.isnan(values)]
                 cells.append(
                     f"{values.mean():.0f} [{values.min():.0f}, {values.max():.0f}] (n={len(values)})"
@@ -283,8 +289,12 @@ def print_tables(args: argparse.Namespace, reports: dict[str, dict], aggregated:
         print("| step | " + " | ".join(sources) + " |")
         print("|---" * (len(sources) + 1) + "|")
         for step, values in aggregated.items():
-            cells = [f"{v['iqm']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]" for v in values.values()]
-            print(f"| {int(step):,} | " + " | ".join(cells) + " |")
+            print(f"| {int(step):,} | " + " | ".join(iqm_cell(value) for value in values.values()) + " |")
+
+
+def iqm_cell(value: dict | None) -> str:
+    """:return: the IQM [interval] of one source at one step, "not reached" where a task has no run that reached it"""
+    return "not reached" if value is None else f"{value['iqm']:.3f} [{value['ci'][0]:.3f}, {value['ci'][1]:.3f}]"
 
 
 def main(argv: list[str] | None = None) -> None:

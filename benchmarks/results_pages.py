@@ -250,7 +250,9 @@ def draw_panels(panels: dict[str, dict[str, tuple[list[int], np.ndarray]]], ylab
     for axes, (title, curves) in zip(all_axes[0], panels.items(), strict=True):
         for index, (label, (steps, per_seed)) in enumerate(curves.items()):
             color = f"C{index}"
-            axes.plot(steps, per_seed.mean(0), marker="o", color=color, label=f"{label} ({len(per_seed)} seeds)")
+            reached = ~np.isnan(per_seed).all(axis=0)  # the mean over the seeds that reached each point
+            mean = np.nanmean(per_seed[:, reached], axis=0)
+            axes.plot(np.asarray(steps)[reached], mean, marker="o", color=color, label=f"{label} ({len(per_seed)} seeds)")
             for seed in per_seed if len(per_seed) > 1 else []:
                 axes.plot(steps, seed, color=color, alpha=0.3, linewidth=0.8)
         axes.set(title=title, xlabel=xlabel, ylabel=ylabel)
@@ -506,7 +508,7 @@ def replication_page(results: dict[str, Json]) -> list[str]:
         if result["aggregate"]:
             sources = list(next(iter(result["aggregate"].values())))
             rows = [
-                [f"{int(step):,}", *(f"{v['iqm']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]" for v in values.values())]
+                [f"{int(step):,}", *(iqm_cell(value) for value in values.values())]
                 for step, values in result["aggregate"].items()
             ]
             lines += ["Interquartile mean of score / 1000 over tasks and seeds [95% stratified bootstrap interval]:", ""]
@@ -530,6 +532,11 @@ def plot_replication(result: Json, path: Path) -> None:
         panels[task] = curves
     unit = next(iter(result["tasks"].values())).get("step_unit", "agent")
     draw_panels(panels, "mean eval return", f"{unit} steps", path)
+
+
+def iqm_cell(value: Json | None) -> str:
+    """:return: an aggregate's IQM [interval] at one step, "not reached" where a task has no run that reached it"""
+    return "not reached" if value is None else f"{value['iqm']:.3f} [{value['ci'][0]:.3f}, {value['ci'][1]:.3f}]"
 
 
 def range_cell(values: np.ndarray) -> str:

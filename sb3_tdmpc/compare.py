@@ -402,7 +402,9 @@ def run_action_repeat(path: Path, env_id: str) -> int:
     return PAPER_ACTION_REPEAT if paper_task_name(env_id) is not None else 1
 
 
-def load_curves(label: str, run_dirs: list[Path], metric: str, step_scales: list[float] | None = None) -> Curves:
+def load_curves(
+    label: str, run_dirs: list[Path], metric: str, step_scales: list[float] | None = None, pad: bool = False
+) -> Curves:
     """
     Read ``evaluations.npz`` of each run (mean over the eval episodes), truncated to the evaluations all runs have.
 
@@ -410,6 +412,7 @@ def load_curves(label: str, run_dirs: list[Path], metric: str, step_scales: list
     :param run_dirs: zoo run folders
     :param metric: ``"reward"`` (eval return) or ``"success"`` (success rate)
     :param step_scales: steps on the x axis per agent step of each run (None: agent steps)
+    :param pad: keep the evaluations of the longest run instead, a shorter run's scores NaN after its last one
     """
     key = "successes" if metric == "success" else "results"
     timesteps, scores = [], []
@@ -418,11 +421,14 @@ def load_curves(label: str, run_dirs: list[Path], metric: str, step_scales: list
             scale = 1.0 if step_scales is None else step_scales[index]
             timesteps.append((log["timesteps"] * scale).round().astype(np.int64))
             scores.append(log[key].mean(axis=1))
-    n_evals = min(len(steps) for steps in timesteps)
-    for steps in timesteps[1:]:
-        if not np.array_equal(steps[:n_evals], timesteps[0][:n_evals]):
+    kept = max(timesteps, key=len) if pad else timesteps[0][: min(len(steps) for steps in timesteps)]
+    for steps in timesteps:
+        if not np.array_equal(steps[: len(kept)], kept[: len(steps)]):
             raise ValueError(f"The {label} runs were evaluated at different steps: {run_dirs}")
-    return Curves(label, timesteps[0][:n_evals], np.stack([score[:n_evals] for score in scores]))
+    table = np.full((len(scores), len(kept)), np.nan)
+    for row, score in zip(table, scores, strict=True):
+        row[: min(len(score), len(kept))] = score[: len(kept)]
+    return Curves(label, kept, table)
 
 
 def load_task_curves(
@@ -517,13 +523,18 @@ def confidence_band(scores: np.ndarray, confidence: float = CONFIDENCE) -> tuple
 
 def values_at(curves: Curves, steps: np.ndarray) -> np.ndarray:
     """
-    Each run's score at ``steps``, linearly interpolated between evaluations (NaN outside the evaluated range).
+    Each run's score at ``steps``, linearly interpolated between evaluations (NaN outside the range the run evaluated:
+    NaN scores are evaluations it has not reached).
 
     :return: shape (n_runs, len(steps))
     """
-    inside = (steps >= curves.timesteps[0]) & (steps <= curves.timesteps[-1])
-    values = np.stack([np.interp(steps, curves.timesteps, run) for run in curves.scores])
-    values[:, ~inside] = np.nan
+    values = np.full((len(curves.scores), len(steps)), np.nan)
+    for row, run in zip(values, curves.scores, strict=True):
+        evaluated = ~np.isnan(run)
+        if evaluated.any():
+            timesteps = curves.timesteps[evaluated]
+            inside = (steps >= timesteps[0]) & (steps <= timesteps[-1])
+            row[inside] = np.interp(steps[inside], timesteps, run[evaluated])
     return values
 
 

@@ -305,6 +305,53 @@ def test_replication_report_against_the_published_seeds(tmp_path, capsys, monkey
     assert ".. image:: /results/plots/replication_tdmpc.png" in page and "cup-catch, env" in page
 
 
+def test_replication_report_uses_the_seeds_that_reached_each_point(tmp_path, capsys, monkeypatch):
+    replication = load_benchmark("replication")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    # TD-MPC: seed 1 has reached 20k env steps only; SAC: no seed has reached 40k
+    for run_id, returns in enumerate([[300.0, 900.0], [500.0]], start=1):
+        write_replication_run(logs, "tdmpc", run_id, "cup-catch", returns, repeat=4)
+        write_replication_run(logs, "sac", run_id, "cup-catch", [10.0], repeat=4)
+    output = Path("replication.json")
+    arguments = ["--algo", "tdmpc", "--tasks", "cup-catch", "--seeds", "2", "-f", str(logs), "--plot-only"]
+    replication.main([*arguments, "--output", str(output)])
+    text = output.read_text()
+    assert "NaN" not in text  # strict JSON: a point not reached is null
+    result = json.loads(text)
+    report = result["tasks"]["cup-catch"]
+    assert report["ours"]["tdmpc"]["per_seed"] == [[300.0, 900.0], [500.0, None]]
+    assert report["ours"]["tdmpc"]["at_published_steps"] == [[300.0, 900.0], [500.0, None]]
+    assert report["mean_within_authors_seeds"]["tdmpc"] == [True, True]  # 400 in [31, 870]; seed 0's 900 in [891, 959]
+    assert result["aggregate"]["40000"]["ours:tdmpc"]["iqm"] == pytest.approx(0.9)
+    assert result["aggregate"]["40000"]["ours:sac"] is None
+    assert list(result["aggregate"]["40000"]) == ["ours:tdmpc", "ours:sac", "paper"]
+    out = capsys.readouterr().out
+    assert "| cup-catch | 40,000 | 900 [900, 900] (n=1) | not reached | 931 [891, 959] (n=5) | yes |" in out
+    assert re.search(r"\| 40,000 \| 0\.900 \[[0-9.]+, [0-9.]+\] \| not reached \| 0\.\d+ \[", out)
+    pages = load_benchmark("results_pages")
+    page = "\n".join(pages.replication_page({"replication_tdmpc": result}))
+    assert "not reached" in page
+    pages.plot_replication(result, tmp_path / "replication.png")  # a mean over the seeds that reached each point
+    assert (tmp_path / "replication.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_curves_of_runs_of_different_lengths_truncate_or_pad(tmp_path):
+    from sb3_tdmpc.compare import load_curves, values_at
+
+    for run_id, returns in enumerate([[300.0, 900.0], [500.0]], start=1):
+        write_replication_run(tmp_path, "tdmpc", run_id, "cup-catch", returns, repeat=4)
+    runs = [tmp_path / "tdmpc" / f"dmc-cup-catch-v0_{run_id}" for run_id in (1, 2)]
+    truncated = load_curves("tdmpc", runs, "reward")
+    np.testing.assert_array_equal(truncated.timesteps, [5000])
+    np.testing.assert_array_equal(truncated.scores, [[300.0], [500.0]])
+    padded = load_curves("tdmpc", runs, "reward", pad=True)
+    np.testing.assert_array_equal(padded.timesteps, [5000, 10000])
+    np.testing.assert_array_equal(padded.scores, [[300.0, 900.0], [500.0, np.nan]])
+    # each run is interpolated within the evaluations it has, NaN beyond them
+    np.testing.assert_allclose(values_at(padded, np.array([5000.0, 7500.0, 10000.0])), [[300, 600, 900], [500, np.nan, np.nan]])
+
+
 def test_an_evaluation_within_an_episode_after_a_published_point_matches_it():
     replication = load_benchmark("replication")
     from sb3_tdmpc.compare import Curves
