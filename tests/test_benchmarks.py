@@ -349,7 +349,8 @@ def test_curves_of_runs_of_different_lengths_truncate_or_pad(tmp_path):
     np.testing.assert_array_equal(padded.timesteps, [5000, 10000])
     np.testing.assert_array_equal(padded.scores, [[300.0, 900.0], [500.0, np.nan]])
     # each run is interpolated within the evaluations it has, NaN beyond them
-    np.testing.assert_allclose(values_at(padded, np.array([5000.0, 7500.0, 10000.0])), [[300, 600, 900], [500, np.nan, np.nan]])
+    values = values_at(padded, np.array([5000.0, 7500.0, 10000.0]))
+    np.testing.assert_allclose(values, [[300, 600, 900], [500, np.nan, np.nan]])
 
 
 def test_an_evaluation_within_an_episode_after_a_published_point_matches_it():
