@@ -150,6 +150,18 @@ EQUIVALENT: dict[tuple[str, str, str, str], str] = {
     ("sb3_tdmpc.common.planner", "if t < horizon - 1:", "t < horizon - 1", "t <= horizon - 1"): (
         "one more dynamics step of the policy-prior rollout, whose latent is never read"
     ),
+    (
+        "sb3_tdmpc.tdmpc2.tdmpc2",
+        "return (weights * (prediction - target).pow(2).mean(dim=-1, keepdim=True)).mean()",
+        "-1",
+        "1",
+    ): "the latents are (B, features): their last dimension is dimension 1",
+    (
+        "sb3_tdmpc.tdmpc2.tdmpc2",
+        "gamma = th.tensor(self.task_gammas, device=self.device)[task].unsqueeze(-1)  # (B, 1)",
+        "-1",
+        "1",
+    ): "the discounts of the windows' tasks are (B,): a new last dimension is dimension 1",
     ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "0.0", "1.0"): (
         "only a NaN target reaches it, whose weights are NaN at any index: the loss is NaN and the update raises either way"
     ),

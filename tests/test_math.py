@@ -237,3 +237,136 @@ def test_update_losses_match_reference(model, prioritized):
     if prioritized:
         np.testing.assert_array_equal(sent["indices"], np.arange(B))
         th.testing.assert_close(sent["priorities"][:, 0], value_errors, rtol=1e-4, atol=1e-5)
+
+
+def test_episodic_update_stops_td_targets_at_terminations_and_moves_the_target_heads_by_tau():
+    """
+    Episodic: the TD target of a terminal step is its reward alone, the termination head's binary cross-entropy joins
+    the total loss, the TD targets read the target Q heads (not the online ones), and the update ends by moving each
+    target parameter by tau towards the updated online one.
+    """
+    th.manual_seed(0)
+    kwargs = small_kwargs(policy_kwargs=dict(model_size=1, latent_dim=16, mlp_dim=32, enc_dim=32, num_q=3, dropout=0.0))
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", episodic=True, termination_coef=0.7, tau=0.2, **kwargs)
+    world_model = model.policy.world_model
+    for p in world_model.parameters():
+        p.data.normal_(0, 0.3)  # the target heads too: they differ from the online ones
+    H, B = 3, 6
+    terminations = th.zeros(H, B, 1)
+    terminations[H - 1, ::2] = 1.0  # windows that end their episode
+    batch = random_windows(H, B)._replace(terminations=terminations)
+    rho, gamma = model.rho, model.gamma
+    th.manual_seed(5)
+    with th.no_grad():
+        next_z = world_model.encode(batch.observations[1:])
+        pi_next = world_model.pi(next_z).action
+        members = th.randperm(world_model.num_q)[:2]
+        q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), BINS)
+        td_target = batch.rewards + gamma * (1 - terminations) * q_next.view(2, H, B, 1).min(0).values
+        z = world_model.encode(batch.observations[0])
+        consistency, reward_loss, value_loss, termination_loss = 0.0, 0.0, 0.0, 0.0
+        for t in range(H):
+            za = th.cat([z, batch.actions[t]], -1)
+            reward_loss += rho**t * soft_ce(world_model.reward_head(za), batch.rewards[t], 101, -10, 10).mean()
+            for head in range(world_model.num_q):
+                logits = reference_q_head(world_model.q_ensemble, head, za)
+                value_loss += rho**t * soft_ce(logits, td_target[t], 101, -10, 10).mean()
+            z = world_model.next(z, batch.actions[t])
+            consistency += rho**t * F.mse_loss(z, next_z[t])
+            termination_loss += F.binary_cross_entropy_with_logits(world_model.termination(z), terminations[t]) / H
+    targets_before = [p.detach().clone() for p in world_model.target_q.parameters()]
+    th.manual_seed(5)
+    model.policy.set_training_mode(True)
+    logged = model._update(batch)
+    assert logged["value_loss"].item() == pytest.approx(value_loss.item() / (H * world_model.num_q), rel=1e-4)
+    assert logged["termination_loss"].item() == pytest.approx(termination_loss.item(), rel=1e-4)
+    expected_total = (
+        20 * consistency.item() / H
+        + 0.1 * reward_loss.item() / H
+        + 0.1 * value_loss.item() / (3 * H)
+        + 0.7 * termination_loss.item()
+    )
+    assert logged["total_loss"].item() == pytest.approx(expected_total, rel=1e-4)
+    for before, target, online in zip(
+        targets_before, world_model.target_q.parameters(), world_model.q_ensemble.parameters(), strict=True
+    ):
+        th.testing.assert_close(target, before + 0.2 * (online - before), rtol=1e-5, atol=1e-6)
+
+
+def test_update_of_dict_observations_rolls_out_from_the_first_step_of_each_window():
+    """The consistency loss of Dict windows: encode every key's step 0, roll out, compare with the encoded steps 1..H."""
+    from tests.conftest import DictObsEnv
+
+    th.manual_seed(0)
+    model = TDMPC2("MultiInputPolicy", DictObsEnv(), gamma=0.95, **small_kwargs())
+    world_model = model.policy.world_model
+    H, B = 3, 5
+    rng = np.random.default_rng(0)
+    windows = random_windows(H, B)
+    observations = {key: th.tensor(rng.normal(size=(H + 1, B, 2)), dtype=th.float32) for key in ("goal", "position")}
+    actions = th.tensor(rng.uniform(0, 1, size=(H, B, 2)), dtype=th.float32)
+    batch = windows._replace(
+        observations=observations, actions=actions, planner_means=th.zeros(H, B, 2), planner_stds=th.ones(H, B, 2)
+    )
+    with th.no_grad():
+        next_z = world_model.encode({key: value[1:] for key, value in observations.items()})
+        z = world_model.encode({key: value[0] for key, value in observations.items()})
+        consistency = 0.0
+        for t in range(H):
+            z = world_model.next(z, actions[t])
+            consistency += model.rho**t * F.mse_loss(z, next_z[t])
+    model.policy.set_training_mode(True)
+    logged = model._update(batch)
+    assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
+
+
+@pytest.mark.parametrize("q_scale, q_output_std", [(4.0, 3.0), (1.5, 0.3)])
+def test_policy_prior_loss_matches_reference(q_scale, q_output_std):
+    """
+    The policy prior's loss written out: ``-mean_t rho^t mean_b(entropy_coef * scaled entropy + Q_avg / S)`` with S the
+    Q scale after its EMA step towards the 5-95 percentile range of the first step's Q values, plus (TD-M(PC)^2, active
+    once S exceeds the threshold) ``beta * mean_t rho^t mean_b(-log N(a; planner mean, max(planner std, min_std)))``.
+    """
+    th.manual_seed(0)
+    model = TDMPC2(
+        "MlpPolicy",
+        "Pendulum-v1",
+        policy_constraint=True,
+        entropy_coef=0.05,
+        prior_coef=2.0,
+        constraint_q_scale_threshold=2.0,
+        tau=0.3,
+        min_std=0.2,
+        **small_kwargs(),
+    )
+    world_model = model.policy.world_model
+    for p in world_model.parameters():
+        p.data.normal_(0, 0.3)
+    world_model.q_ensemble.output_linear.weight.data.normal_(0, q_output_std)  # 3.0: Q values that range beyond 1
+    world_model.q_scale.fill_(q_scale)
+    H, B = 3, 6
+    batch = random_windows(H, B)._replace(
+        planner_means=th.rand(H, B, 1) * 2 - 1, planner_stds=th.tensor([0.1, 0.5]).repeat(H, B // 2).unsqueeze(-1)
+    )
+    rho_weights = model.rho ** th.arange(H + 1, dtype=th.float32)
+    zs = world_model.encode(th.randn(H + 1, B, 3)).detach()
+    th.manual_seed(3)
+    with th.no_grad():
+        sample = world_model.pi(zs)
+        q = world_model.Q(zs, sample.action, "avg")
+        high, low = th.quantile(q[0].flatten(), 0.95), th.quantile(q[0].flatten(), 0.05)
+        scale = q_scale + 0.3 * (max((high - low).item(), 1.0) - q_scale)
+        objective = 0.05 * sample.scaled_entropy + q / max(scale, 1.0)
+        objective_loss = -sum(rho_weights[t] * objective[t].mean() for t in range(H + 1)) / (H + 1)
+        planner = th.distributions.Normal(batch.planner_means, batch.planner_stds.clamp(min=0.2))
+        log_likelihood = planner.log_prob(sample.action[:H]).sum(-1)
+        constraint = -sum(rho_weights[t] * log_likelihood[t].mean() for t in range(H)) / H
+    th.manual_seed(3)
+    metrics = model._update_policy_prior(zs, batch, rho_weights)
+    assert world_model.q_scale.item() == pytest.approx(scale, rel=1e-5)
+    assert metrics["pi_objective_loss"].item() == pytest.approx(objective_loss.item(), rel=1e-5)
+    assert metrics["policy_constraint_loss"].item() == pytest.approx(constraint.item(), rel=1e-5)
+    active = scale > 2.0
+    assert metrics["policy_constraint_active"].item() == float(active)
+    beta = 2.0 * 1 / 61
+    assert metrics["pi_loss"].item() == pytest.approx(objective_loss.item() + active * beta * constraint.item(), rel=1e-5)
