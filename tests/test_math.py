@@ -370,3 +370,19 @@ def test_policy_prior_loss_matches_reference(q_scale, q_output_std):
     assert metrics["policy_constraint_active"].item() == float(active)
     beta = 2.0 * 1 / 61
     assert metrics["pi_loss"].item() == pytest.approx(objective_loss.item() + active * beta * constraint.item(), rel=1e-5)
+    # the Q heads are read with their parameters detached: the policy loss leaves no gradient on them
+    assert all(p.grad is None for p in world_model.q_ensemble.parameters())
+
+
+def test_a_frozen_policy_prior_refuses_a_non_finite_policy_loss():
+    """Adaptation that trains the task embedding only freezes the prior: a NaN policy loss still stops the update."""
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    world_model = model.policy.world_model
+    world_model.policy_prior.requires_grad_(False)
+    zs = world_model.encode(th.randn(4, 5, 3)).detach()
+    zs[1, 2, 0] = float("nan")
+    batch = random_windows(3, 5)
+    with pytest.raises(FloatingPointError, match="non-finite pi_loss=nan"):
+        model._update_policy_prior(zs, batch, model.rho ** th.arange(4, dtype=th.float32))
+    finite = model._update_policy_prior(zs.nan_to_num(0.0), batch, model.rho ** th.arange(4, dtype=th.float32))
+    assert th.isfinite(finite["pi_loss"])
