@@ -134,7 +134,10 @@ TEST_FILES = [
 
 # Survivors judged equivalent (no observable behaviour differs): (module, source line, original, mutant) -> why.
 _TWO_HOT_LOWER = "lower = position.floor().nan_to_num(0.0).clamp(0, num_bins - 1)"
-EQUIVALENT: dict[tuple[str, str, str, str], str] = {
+_CHOSEN_ELITE = "action = elite_actions[0].gather(1, chosen[:, :, None].expand(-1, -1, action_dim)).squeeze(1)"
+_PRIOR_ROLLOUT_STEP = "if t < horizon - 1:"
+# (module, stripped source line, original, mutated[, column]) -> why the change cannot alter behaviour.
+EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str] = {
     ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "num_bins - 1", "num_bins + 1"): (
         "the position is already clamped to [0, num_bins - 1], so its floor never exceeds the bound"
     ),
@@ -147,9 +150,21 @@ EQUIVALENT: dict[tuple[str, str, str, str], str] = {
         "action + std[0] * randn(n_envs, action_dim)",
         "action - std[0] * randn(n_envs, action_dim)",
     ): ("the exploration noise is a standard normal draw, whose negation has the same distribution"),
-    ("sb3_tdmpc.common.planner", "if t < horizon - 1:", "t < horizon - 1", "t <= horizon - 1"): (
+    ("sb3_tdmpc.common.planner", _PRIOR_ROLLOUT_STEP, "t < horizon - 1", "t <= horizon - 1"): (
         "one more dynamics step of the policy-prior rollout, whose latent is never read"
     ),
+    ("sb3_tdmpc.common.planner", _PRIOR_ROLLOUT_STEP, "horizon - 1", "horizon + 1"): (
+        "two more dynamics steps of the policy-prior rollout, whose latents are never read"
+    ),
+    ("sb3_tdmpc.common.planner", _CHOSEN_ELITE, "-1", "1", 70): (
+        "chosen[:, :, None] is (n_envs, 1, 1): expand keeps its size-1 second dimension with -1 or 1"
+    ),
+    (
+        "sb3_tdmpc.common.planner",
+        "mean = config.momentum * mean + (1 - config.momentum) * elite_mean if config.momentum > 0 else elite_mean",
+        "config.momentum > 0",
+        "config.momentum >= 0",
+    ): "momentum 0 mixes 0 * mean + 1 * elite_mean: the elite mean itself (the means are finite)",
     (
         "sb3_tdmpc.tdmpc2.tdmpc2",
         "return (weights * (prediction - target).pow(2).mean(dim=-1, keepdim=True)).mean()",
@@ -679,7 +694,9 @@ def summary(mutants: list[Mutant]) -> list[dict[str, Any]]:
 
 
 def equivalence(mutant: Mutant) -> str | None:
-    return EQUIVALENT.get((mutant.module, mutant.context, mutant.original, mutant.mutated))
+    """:return: why the mutant is equivalent (keyed with its column where a line has two alike changes), or None"""
+    key = (mutant.module, mutant.context, mutant.original, mutant.mutated)
+    return EQUIVALENT.get((*key, mutant.column), EQUIVALENT.get(key))
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:

@@ -273,3 +273,80 @@ def test_sequences_of_nan_value_count_as_zero():
     config = MPPIConfig(horizon=1, iterations=1, num_samples=64, num_elites=1, num_pi_trajs=0)
     result = plan(NaNRewardModel(GOAL), th.zeros(8, 4), th.zeros(8, 1, 2), config, False, th.Generator().manual_seed(0))
     assert th.all(result.action[:, 0] <= 0) and th.all(th.isfinite(result.mean))
+
+
+class LatentPolicyModel(QuadraticRewardModel):
+    """
+    The latent accumulates the actions; the policy prior reads the latent (tanh of its first entries plus 0.3), and the
+    reward is -(a - prior(z))^2: the prior's own sequence is the only one of reward 0.
+    """
+
+    def next(self, z, a):
+        return z + F.pad(a, (0, z.shape[-1] - a.shape[-1]))
+
+    def policy_action(self, z, generator=None):
+        return th.tanh(z[..., : self.action_dim] + 0.3)
+
+    def predicted_reward(self, z, a):
+        return -((a - self.policy_action(z)) ** 2).sum(-1, keepdim=True)
+
+
+def test_policy_prior_sequences_roll_the_prior_through_the_dynamics():
+    """a_0 = pi(z_0), z_{t+1} = next(z_t, a_t), a_{t+1} = pi(z_{t+1}) to the last step, from each env's own latent."""
+    model = LatentPolicyModel(GOAL)
+    config = MPPIConfig(horizon=3, iterations=1, num_samples=8, num_elites=1, num_pi_trajs=2, max_std=0.05, min_std=0.05)
+    z = th.tensor([[0.4, -0.2, 1.0, 2.0], [-0.5, 0.1, -1.0, 0.5]])
+    expected, latent = [], z
+    for _ in range(3):
+        expected.append(model.policy_action(latent))
+        latent = model.next(latent, expected[-1])
+    expected = th.stack(expected, dim=1)  # (n_envs, H, A)
+    result = plan(model, z, th.zeros(2, 3, 2), config, False, th.Generator().manual_seed(0))
+    th.testing.assert_close(result.action, expected[:, 0])
+    th.testing.assert_close(result.warm_start_mean[:, :2], expected[:, 1:])  # the elite, shifted
+
+
+class TerminatingModel(FinalActionValueModel):
+    """Every step terminates (logit 30); the terminal value 10 * a_H[0] pulls the last action up where not cut."""
+
+    def termination(self, z):
+        return th.full((*z.shape[:-1], 1), 30.0)
+
+
+def test_per_env_episodic_flags_cut_only_their_envs_plans():
+    """With ``episodic`` per env, an env's plan is that of an all-episodic plan or of a never-terminating one."""
+    sizes = dict(horizon=3, iterations=2, num_samples=64, num_elites=8, num_pi_trajs=0, discount=0.9)
+    model, z, warm_start = TerminatingModel(GOAL), th.zeros(2, 4), th.zeros(2, 3, 2)
+
+    def plan_with(episodic: bool, flags: th.Tensor | None):
+        config = MPPIConfig(**sizes, episodic=episodic)
+        return plan(model, z, warm_start, config, False, th.Generator().manual_seed(3), episodic=flags)
+
+    mixed, cut, uncut = plan_with(True, th.tensor([True, False])), plan_with(True, None), plan_with(False, None)
+    th.testing.assert_close(mixed.warm_start_mean[0], cut.warm_start_mean[0])
+    th.testing.assert_close(mixed.warm_start_mean[1], uncut.warm_start_mean[1])
+    assert (cut.warm_start_mean[1] - uncut.warm_start_mean[1]).abs().max() > 0.1  # the flags matter here
+
+
+def test_exploration_adds_noise_of_the_planned_std_and_stays_in_bounds():
+    """explore=True executes the planned action plus N(0, std^2) noise, clamped to [-1, 1]."""
+    n_envs = 2000
+
+    def plan_with(explore: bool, std: float):
+        config = MPPIConfig(horizon=1, iterations=1, num_samples=8, num_elites=2, num_pi_trajs=0, min_std=std, max_std=std)
+        return plan(
+            QuadraticRewardModel(GOAL),
+            th.zeros(n_envs, 4),
+            th.zeros(n_envs, 1, 2),
+            config,
+            explore,
+            th.Generator().manual_seed(0),
+        )
+
+    planned, explored = plan_with(False, 0.05), plan_with(True, 0.05)
+    th.testing.assert_close(explored.std, th.full((n_envs, 2), 0.05))
+    noise = (explored.action - planned.action) / 0.05  # the same random stream up to the exploration draw
+    assert noise.abs().max() < 10  # never clamped here: the planned actions lie near the goal
+    assert abs(noise.mean().item()) < 0.05 and 0.95 < noise.std().item() < 1.05
+    wide = plan_with(True, 1.0).action
+    assert wide.min().item() == -1.0 and wide.max().item() == 1.0  # noise of std 1 around the goal reaches both bounds
