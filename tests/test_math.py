@@ -193,6 +193,22 @@ def test_mppi_finds_the_best_action_sequence_per_env():
     assert th.all(result.std >= config.min_std) and th.all(result.std <= config.max_std)
 
 
+def reference_td_targets(world_model, batch, gamma: float) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The official update's TD targets of Pendulum-shaped windows: ``r + gamma * (1 - terminated) * Q'``, with Q' the
+    smaller of two random target heads at (z', pi(z')), drawn from the global random stream as the update draws them.
+
+    :return: the encoded next observations (H, B, latent) and the TD targets (H, B, 1)
+    """
+    H, B = batch.actions.shape[:2]
+    with th.no_grad():
+        next_z = world_model.encode(batch.observations[1:])
+        pi_next = world_model.pi(next_z).action
+        members = th.randperm(world_model.num_q)[:2]
+        q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), BINS)
+        return next_z, batch.rewards + gamma * (1 - batch.terminations) * q_next.view(2, H, B, 1).min(0).values
+
+
 @pytest.mark.parametrize("prioritized", [False, True])
 def test_update_losses_match_reference(model, prioritized):
     """
@@ -209,12 +225,8 @@ def test_update_losses_match_reference(model, prioritized):
         model.replay_buffer.update_priorities = lambda indices, priorities: sent.update(indices=indices, priorities=priorities)
     rho, gamma = model.rho, model.gamma
     th.manual_seed(5)
+    next_z, td_target = reference_td_targets(world_model, batch, gamma)
     with th.no_grad():
-        next_z = world_model.encode(batch.observations[1:])
-        pi_next = world_model.pi(next_z).action
-        members = th.randperm(world_model.num_q)[:2]
-        q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), BINS)
-        td_target = batch.rewards + gamma * q_next.view(2, H, B, 1).min(0).values
         z = world_model.encode(batch.observations[0])
         consistency, reward_loss, value_loss, value_errors = 0.0, 0.0, 0.0, th.zeros(B)
         for t in range(H):
@@ -257,12 +269,8 @@ def test_episodic_update_stops_td_targets_at_terminations_and_moves_the_target_h
     batch = random_windows(H, B)._replace(terminations=terminations)
     rho, gamma = model.rho, model.gamma
     th.manual_seed(5)
+    next_z, td_target = reference_td_targets(world_model, batch, gamma)
     with th.no_grad():
-        next_z = world_model.encode(batch.observations[1:])
-        pi_next = world_model.pi(next_z).action
-        members = th.randperm(world_model.num_q)[:2]
-        q_next = two_hot_inv(world_model.target_q(th.cat([next_z, pi_next], -1).view(-1, 17), members), BINS)
-        td_target = batch.rewards + gamma * (1 - terminations) * q_next.view(2, H, B, 1).min(0).values
         z = world_model.encode(batch.observations[0])
         consistency, reward_loss, value_loss, termination_loss = 0.0, 0.0, 0.0, 0.0
         for t in range(H):
