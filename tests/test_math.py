@@ -328,8 +328,8 @@ def test_update_of_dict_observations_rolls_out_from_the_first_step_of_each_windo
     assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
 
 
-@pytest.mark.parametrize("q_scale, q_output_std", [(4.0, 3.0), (1.5, 0.3)])
-def test_policy_prior_loss_matches_reference(q_scale, q_output_std):
+@pytest.mark.parametrize("q_scale, q_output_std, at_threshold", [(4.0, 3.0, False), (1.5, 0.3, False), (3.0, 0.3, True)])
+def test_policy_prior_loss_matches_reference(q_scale, q_output_std, at_threshold):
     """
     The policy prior's loss written out: ``-mean_t rho^t mean_b(entropy_coef * scaled entropy + Q_avg / S)`` with S the
     Q scale after its EMA step towards the 5-95 percentile range of the first step's Q values, plus (TD-M(PC)^2, active
@@ -352,6 +352,9 @@ def test_policy_prior_loss_matches_reference(q_scale, q_output_std):
         p.data.normal_(0, 0.3)
     world_model.q_ensemble.output_linear.weight.data.normal_(0, q_output_std)  # 3.0: Q values that range beyond 1
     world_model.q_scale.fill_(q_scale)
+    threshold = 2.0
+    if at_threshold:  # the scale lands exactly on the threshold (its range clamped to 1): not above it, inactive
+        threshold = model.constraint_q_scale_threshold = th.tensor([q_scale]).lerp(th.tensor([1.0]), 0.3).item()
     H, B = 3, 6
     batch = random_windows(H, B)._replace(
         planner_means=th.rand(H, B, 1) * 2 - 1, planner_stds=th.tensor([0.1, 0.5]).repeat(H, B // 2).unsqueeze(-1)
@@ -374,7 +377,7 @@ def test_policy_prior_loss_matches_reference(q_scale, q_output_std):
     assert world_model.q_scale.item() == pytest.approx(scale, rel=1e-5)
     assert metrics["pi_objective_loss"].item() == pytest.approx(objective_loss.item(), rel=1e-5)
     assert metrics["policy_constraint_loss"].item() == pytest.approx(constraint.item(), rel=1e-5)
-    active = scale > 2.0
+    active = not at_threshold and scale > threshold
     assert metrics["policy_constraint_active"].item() == float(active)
     beta = 2.0 * 1 / 61
     assert metrics["pi_loss"].item() == pytest.approx(objective_loss.item() + active * beta * constraint.item(), rel=1e-5)
