@@ -613,6 +613,38 @@ def covering_tests(
     return chosen
 
 
+# pytest's exit codes that say nothing of the mutant: an internal error, a test id or file that does not exist (a
+# coverage file older than the tests), no test collected; and the child's own failure (99).
+HARNESS_ERRORS = {
+    int(code) for code in (pytest.ExitCode.INTERNAL_ERROR, pytest.ExitCode.USAGE_ERROR, pytest.ExitCode.NO_TESTS_COLLECTED)
+}
+HARNESS_ERRORS.add(99)
+
+
+def outcome(code: int) -> str:
+    """
+    :param code: the exit code of a mutant's child (pytest's)
+    :return: "survived" (its tests passed), "error" (the run says nothing of the mutant; it runs again next time) or
+        "killed" (a test failed, the collection failed on the mutated module, or the child crashed)
+    """
+    if code == 0:
+        return "survived"
+    return "error" if code in HARNESS_ERRORS else "killed"
+
+
+def merged_coverage(coverage: dict[str, Any], added: dict[str, Any], added_tests: list[str]) -> dict[str, Any]:
+    """
+    :param added_tests: the ids and files whose tests ``added`` holds, traced again
+    :return: ``coverage`` without its records of those tests (ids of parametrizations that no longer exist included),
+        with ``added``'s
+    """
+
+    def replaced(nodeid: str) -> bool:
+        return any(nodeid == test or nodeid.startswith((f"{test}::", f"{test}[")) for test in added_tests)
+
+    return {**{nodeid: record for nodeid, record in coverage.items() if not replaced(nodeid)}, **added}
+
+
 def run_mutants(mutants: list[Mutant], coverage: dict[str, Any], args: argparse.Namespace, save: Any) -> None:
     """
     Run the pending mutants, ``args.workers`` at a time; ``save`` is called after each result. A mutant's time limit is
@@ -652,8 +684,7 @@ def run_mutants(mutants: list[Mutant], coverage: dict[str, Any], args: argparse.
                     os.waitpid(pid, 0)
                     mutant.status = "timeout"
                 else:
-                    code = os.waitstatus_to_exitcode(status)
-                    mutant.status = {0: "survived", 1: "killed", 99: "error"}.get(code, "killed")
+                    mutant.status = outcome(os.waitstatus_to_exitcode(status))
                 if os.path.exists(failure_file):
                     mutant.killed_by = Path(failure_file).read_text()
                     counts = kills.setdefault(mutant.module, {})
@@ -812,7 +843,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"coverage of {len(args.add_tests)} added tests...", flush=True)
             added = Path(scratch) / "added.json"
             run_coverage(args.add_tests, files, added, Path(scratch) / "added.log")
-            merged = {**json.loads(coverage_path.read_text()), **json.loads(added.read_text())}
+            merged = merged_coverage(json.loads(coverage_path.read_text()), json.loads(added.read_text()), args.add_tests)
             coverage_path.write_text(json.dumps(merged))
     coverage = json.loads(coverage_path.read_text())
 

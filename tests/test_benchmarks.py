@@ -387,6 +387,21 @@ def test_replication_passes_the_ray_flags_to_compare_instead_of_jobs():
     assert "--ray-address" not in local and local[local.index("--jobs") + 1] == "3"
 
 
+def test_mutation_coverage_of_traced_again_tests_replaces_their_old_records():
+    mutation = load_benchmark("mutation")
+    old = {f"tests/test_a.py::{name}": {"seconds": 1.0} for name in ("test_x[1-2]", "test_x[3-4]", "test_y", "test_xy")}
+    old["tests/test_b.py::test_z"] = {"seconds": 2.0}
+    added = {"tests/test_a.py::test_x[1-2-True]": {"seconds": 3.0}}
+    # an id drops its parametrizations that no longer exist, and nothing else
+    merged = mutation.merged_coverage(old, added, ["tests/test_a.py::test_x"])
+    assert sorted(merged) == sorted(["tests/test_a.py::test_x[1-2-True]", *list(old)[2:]])
+    # a file drops all of its records
+    assert sorted(mutation.merged_coverage(old, added, ["tests/test_a.py"])) == sorted([*added, "tests/test_b.py::test_z"])
+    assert [mutation.outcome(code) for code in (0, 1, 2, 3, 4, 5, 99, -11)] == [
+        "survived", "killed", "killed", "error", "error", "error", "error", "killed"
+    ]  # fmt: skip
+
+
 def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_survivors(tmp_path):
     """benchmarks/mutation.py on two lines of two_hot and symlog, against tests/test_math.py."""
     output = tmp_path / "mutation.json"
@@ -409,3 +424,13 @@ def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_surv
     assert row["equivalent"] == 3 and row["score"] == 0.4 and row["score_without_equivalent"] == 1.0
     assert data["machine"]["cpus"] == os.cpu_count() and data["versions"]["sb3_tdmpc"]
     assert "| sb3_tdmpc.common.distributional | 5 | 2 |" in result.stdout
+    # a coverage file naming a test that no longer exists: the mutant's run says nothing of it, an error (not a kill)
+    stale = tmp_path / "stale_coverage.json"
+    covered = {str(ROOT / "sb3_tdmpc" / "common" / "distributional.py"): [14]}
+    stale.write_text(json.dumps({"tests/test_math.py::test_gone": {"seconds": 0.1, "passed": True, "lines": covered}}))
+    command = [sys.executable, "benchmarks/mutation.py", "--modules", "sb3_tdmpc.common.distributional", "--only-lines"]
+    command += ["14", "--coverage", str(stale), "--output", str(tmp_path / "stale.json"), "--max-mutants", "1"]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    (mutant,) = json.loads((tmp_path / "stale.json").read_text())["mutants"]
+    assert mutant["status"] == "error" and mutant["killed_by"] is None
