@@ -593,11 +593,17 @@ def warm_up() -> None:
 
 
 def covering_tests(
-    mutant: Mutant, coverage: dict[str, dict[str, Any]], max_seconds: float, budget: float, kills: dict[str, int]
+    mutant: Mutant,
+    coverage: dict[str, dict[str, Any]],
+    max_seconds: float,
+    budget: float,
+    kills: dict[str, int],
+    first: frozenset[str] = frozenset(),
 ) -> list[tuple[str, float]]:
     """
-    The passing tests that execute a line of the mutant, those that killed the most mutants of its module first, then
-    the fastest, as many as fit in ``budget`` seconds (their unmutated durations; at least one).
+    The passing tests that execute a line of the mutant: those in ``first`` (written since its last run), then those
+    that killed the most mutants of its module, then the fastest, as many as fit in ``budget`` seconds (their unmutated
+    durations; at least one).
     """
     path = str(module_path(mutant.module))
     wanted = set(range(mutant.line, mutant.end_line + 1))
@@ -606,7 +612,7 @@ def covering_tests(
         if record["passed"] and record["seconds"] <= max_seconds and wanted & set(record["lines"].get(path, ())):
             found.append((nodeid, record["seconds"]))
     chosen: list[tuple[str, float]] = []
-    for nodeid, seconds in sorted(found, key=lambda pair: (-kills.get(pair[0], 0), pair[1])):
+    for nodeid, seconds in sorted(found, key=lambda pair: (pair[0] not in first, -kills.get(pair[0], 0), pair[1])):
         if chosen and sum(spent for _, spent in chosen) + seconds > budget:
             continue
         chosen.append((nodeid, seconds))
@@ -645,9 +651,12 @@ def merged_coverage(coverage: dict[str, Any], added: dict[str, Any], added_tests
     return {**{nodeid: record for nodeid, record in coverage.items() if not replaced(nodeid)}, **added}
 
 
-def run_mutants(mutants: list[Mutant], coverage: dict[str, Any], args: argparse.Namespace, save: Any) -> None:
+def run_mutants(
+    mutants: list[Mutant], coverage: dict[str, Any], args: argparse.Namespace, save: Any, first: frozenset[str] = frozenset()
+) -> None:
     """
-    Run the pending mutants, ``args.workers`` at a time; ``save`` is called after each result. A mutant's time limit is
+    Run the pending mutants, ``args.workers`` at a time, each with the covering tests in ``first`` chosen before the
+    others; ``save`` is called after each result. A mutant's time limit is
     in CPU seconds of its child (so that other work on the machine does not turn slow tests into timeouts), with a
     wall-clock limit ten times as long for a child that waits instead of computing.
     """
@@ -662,7 +671,8 @@ def run_mutants(mutants: list[Mutant], coverage: dict[str, Any], args: argparse.
         while queue or running:
             while queue and len(running) < args.workers:
                 mutant = queue.pop(0)
-                tests = covering_tests(mutant, coverage, args.max_test_seconds, args.budget, kills.get(mutant.module, {}))
+                module_kills = kills.get(mutant.module, {})
+                tests = covering_tests(mutant, coverage, args.max_test_seconds, args.budget, module_kills, first)
                 if not tests:
                     mutant.status = "not covered"
                     save()
@@ -763,7 +773,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--output", type=Path, default=RESULTS, help="results file (JSON); a run continues its pending mutants"
     )
-    parser.add_argument("--add-tests", nargs="+", default=[], help="tests (ids or files) written since the coverage file")
+    parser.add_argument(
+        "--add-tests",
+        nargs="+",
+        default=[],
+        help="tests (ids or files) written since the coverage file: traced, then run first against the mutants they cover",
+    )
     parser.add_argument("--rerun-survivors", action="store_true", help="run the survived and not covered mutants again")
     parser.add_argument("--fresh", action="store_true", help="ignore the results of an earlier run in --output")
     parser.add_argument(
@@ -833,6 +848,7 @@ def main(argv: list[str] | None = None) -> int:
 
     coverage_path = args.coverage or args.output.with_name(args.output.stem + "_coverage.json")
     files = {str(module_path(module)) for module in TARGETS}
+    first: frozenset[str] = frozenset()
     with tempfile.TemporaryDirectory() as scratch:
         if not coverage_path.exists():
             print(f"coverage of the unmutated tests ({len(args.test_files)} files)...", flush=True)
@@ -843,7 +859,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"coverage of {len(args.add_tests)} added tests...", flush=True)
             added = Path(scratch) / "added.json"
             run_coverage(args.add_tests, files, added, Path(scratch) / "added.log")
-            merged = merged_coverage(json.loads(coverage_path.read_text()), json.loads(added.read_text()), args.add_tests)
+            added_records = json.loads(added.read_text())
+            first = frozenset(added_records)  # the tests written for the mutants run first against them
+            merged = merged_coverage(json.loads(coverage_path.read_text()), added_records, args.add_tests)
             coverage_path.write_text(json.dumps(merged))
     coverage = json.loads(coverage_path.read_text())
 
@@ -855,7 +873,7 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         write_results(args, mutants, coverage_path, header)
 
-    run_mutants(mutants, coverage, args, save)
+    run_mutants(mutants, coverage, args, save, first)
     save()
     print(markdown(summary(mutants)))
     return 0

@@ -387,7 +387,7 @@ def test_replication_passes_the_ray_flags_to_compare_instead_of_jobs():
     assert "--ray-address" not in local and local[local.index("--jobs") + 1] == "3"
 
 
-def test_mutation_coverage_of_traced_again_tests_replaces_their_old_records():
+def test_mutation_coverage_merge_test_order_and_exit_codes():
     mutation = load_benchmark("mutation")
     old = {f"tests/test_a.py::{name}": {"seconds": 1.0} for name in ("test_x[1-2]", "test_x[3-4]", "test_y", "test_xy")}
     old["tests/test_b.py::test_z"] = {"seconds": 2.0}
@@ -397,6 +397,13 @@ def test_mutation_coverage_of_traced_again_tests_replaces_their_old_records():
     assert sorted(merged) == sorted(["tests/test_a.py::test_x[1-2-True]", *list(old)[2:]])
     # a file drops all of its records
     assert sorted(mutation.merged_coverage(old, added, ["tests/test_a.py"])) == sorted([*added, "tests/test_b.py::test_z"])
+    # the tests of a mutant's line: those written for it first, then those that killed most, then the fastest
+    mutant = mutation.Mutant("m", "f", 0, "constant", 3, 0, 3, "1", "2", "x = 1")
+    lines = {str(mutation.module_path("m")): [3]}
+    coverage = {name: {"seconds": seconds, "passed": True, "lines": lines} for name, seconds in [("a", 1), ("b", 2), ("c", 5)]}
+    assert mutation.covering_tests(mutant, coverage, 60, 60, {"b": 3}) == [("b", 2), ("a", 1), ("c", 5)]
+    assert mutation.covering_tests(mutant, coverage, 60, 60, {"b": 3}, frozenset({"c"})) == [("c", 5), ("b", 2), ("a", 1)]
+    assert mutation.covering_tests(mutant, coverage, 60, 3, {}) == [("a", 1), ("b", 2)]  # within the budget
     assert [mutation.outcome(code) for code in (0, 1, 2, 3, 4, 5, 99, -11)] == [
         "survived", "killed", "killed", "error", "error", "error", "error", "killed"
     ]  # fmt: skip
