@@ -310,6 +310,8 @@ def cut_mutation(tokens: list[str], output: Path) -> list[str]:
         "--only-lines": "14",
         "--test-files": "tests/test_math.py::test_symlog_symexp_inverse",
     }
+    if "--add-tests" in tokens:  # the tests written since: the same one, traced again
+        cuts["--add-tests"] = cuts["--test-files"]
     for flag, value in cuts.items():
         tokens = set_flag(tokens, flag, value)
     return set_flag(tokens, "--output", str(output / "mutation.json"))
