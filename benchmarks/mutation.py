@@ -182,6 +182,31 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
     ),
 }
 
+# (module, stripped source line) -> what the tests of the default budget cannot see of the mutants of that line, for
+# survivors that are not equivalent.
+_COMPILED_BRANCH = (
+    "runs only inside torch.compile, where the line tracer sees nothing, so no test is chosen for it; "
+    "tests/test_graphs.py::test_compiled_whole_graphs_equal_eager_and_load_across runs it against eager"
+)
+NOTES: dict[tuple[str, str], str] = {
+    (
+        "sb3_tdmpc.common.planner",
+        "if th.compiler.is_compiling():  # dynamo has no out= into a strided view; the compiler fuses the copy anyway",
+    ): (
+        "eager, both branches draw the same samples; compiled, dynamo refuses out= into a view: "
+        "tests/test_graphs.py::test_compiled_whole_graphs_equal_eager_and_load_across[TDMPC2] kills it, a test longer "
+        "than the default limit (--max-test-seconds 2000 runs it)"
+    ),
+    (
+        "sb3_tdmpc.common.planner",
+        "draw = th.addcmul(mean.unsqueeze(2), std.unsqueeze(2), noise).clamp(-1, 1)",
+    ): _COMPILED_BRANCH,
+    (
+        "sb3_tdmpc.common.planner",
+        "sampled.copy_(draw if sequence_mask is None else draw * sequence_mask)",
+    ): _COMPILED_BRANCH,
+}
+
 # Calls whose removal only changes what is logged or warned about.
 REPORTING_CALLS = {"record", "warn", "info", "debug", "print", "dump"}
 
@@ -740,6 +765,13 @@ def equivalence(mutant: Mutant) -> str | None:
     return EQUIVALENT.get((*key, mutant.column), EQUIVALENT.get(key))
 
 
+def note(mutant: Mutant) -> str | None:
+    """:return: what the tests of the default budget cannot see of a mutant that is not killed, or None"""
+    if mutant.status not in ("survived", "not covered") or equivalence(mutant) is not None:
+        return None
+    return NOTES.get((mutant.module, mutant.context))
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| module | mutants | killed | timeout | survived | not covered | equivalent | score | without equivalent |",
@@ -819,7 +851,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         data["summary"] = summary(mutants)
         for record, mutant in zip(data["mutants"], mutants, strict=True):
-            record["equivalent"] = equivalence(mutant)
+            record["equivalent"], record["note"] = equivalence(mutant), note(mutant)
         args.output.write_text(json.dumps(data, indent=1))
         print(markdown(data["summary"]))
         return 0
@@ -887,7 +919,9 @@ def write_results(args: argparse.Namespace, mutants: list[Mutant], coverage_path
         "coverage_file": str(coverage.relative_to(ROOT)) if coverage.is_relative_to(ROOT) else coverage.name,
         "test_files": args.test_files,
         "summary": summary(mutants),
-        "mutants": [{**dataclasses.asdict(mutant), "equivalent": equivalence(mutant)} for mutant in mutants],
+        "mutants": [
+            {**dataclasses.asdict(mutant), "equivalent": equivalence(mutant), "note": note(mutant)} for mutant in mutants
+        ],
     }
     temporary = args.output.with_suffix(".json.tmp")
     temporary.write_text(json.dumps(data, indent=1))

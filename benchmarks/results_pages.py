@@ -627,6 +627,7 @@ def mutation_page(name: str, result: Json) -> list[str]:
             f"``{mutant['original']}`` → ``{mutant['mutated']}``",
             mutant["status"],
             mutant["equivalent"] or "",
+            mutant.get("note") or "",
         ]
         for mutant in result["mutants"]
         if mutant["status"] in ("survived", "not covered")
@@ -634,7 +635,8 @@ def mutation_page(name: str, result: Json) -> list[str]:
     settings = result["settings"]
     return [
         *provenance(result),
-        f"Each mutant ran the tests that execute its lines, those that killed the most mutants of its module first, "
+        f"Each mutant ran the tests that execute its lines (tests added since its last run first, then those that "
+        "killed the most mutants of its module), "
         f"at most {number(settings['budget_s'])} s of them (their unmutated durations; tests over "
         f"{number(settings['max_test_s'])} s left out), from "
         + ", ".join(f"``{path}``" for path in result["test_files"])
@@ -655,9 +657,10 @@ def mutation_page(name: str, result: Json) -> list[str]:
             ],
             rows,
         ),
-        "The mutants that no test killed, with the reason of those that change no behaviour:",
+        "The mutants that no test killed, with the reason of those that change no behaviour, and what the tests of the "
+        "budget cannot see of some others:",
         "",
-        *list_table(["where", "function", "mutant", "status", "equivalent because"], survivors),
+        *list_table(["where", "function", "mutant", "status", "equivalent because", "note"], survivors),
     ]
 
 
