@@ -336,9 +336,12 @@ def test_policy_prior_loss_matches_reference(q_scale, q_output_std, at_threshold
     once S exceeds the threshold) ``beta * mean_t rho^t mean_b(-log N(a; planner mean, max(planner std, min_std)))``.
     """
     th.manual_seed(0)
+    from tests.test_run import MatrixActionEnv  # 4 action entries: beta scales with them
+
     model = TDMPC2(
         "MlpPolicy",
-        "Pendulum-v1",
+        MatrixActionEnv(),
+        gamma=0.9,
         policy_constraint=True,
         entropy_coef=0.05,
         prior_coef=2.0,
@@ -356,9 +359,8 @@ def test_policy_prior_loss_matches_reference(q_scale, q_output_std, at_threshold
     if at_threshold:  # the scale lands exactly on the threshold (its range clamped to 1): not above it, inactive
         threshold = model.constraint_q_scale_threshold = th.tensor([q_scale]).lerp(th.tensor([1.0]), 0.3).item()
     H, B = 3, 6
-    batch = random_windows(H, B)._replace(
-        planner_means=th.rand(H, B, 1) * 2 - 1, planner_stds=th.tensor([0.1, 0.5]).repeat(H, B // 2).unsqueeze(-1)
-    )
+    stds = th.tensor([0.1, 0.5]).repeat(H, B, 2)  # below the std floor and above it
+    batch = random_windows(H, B)._replace(planner_means=th.rand(H, B, 4) * 2 - 1, planner_stds=stds)
     rho_weights = model.rho ** th.arange(H + 1, dtype=th.float32)
     zs = world_model.encode(th.randn(H + 1, B, 3)).detach()
     th.manual_seed(3)
@@ -379,7 +381,7 @@ def test_policy_prior_loss_matches_reference(q_scale, q_output_std, at_threshold
     assert metrics["policy_constraint_loss"].item() == pytest.approx(constraint.item(), rel=1e-5)
     active = not at_threshold and scale > threshold
     assert metrics["policy_constraint_active"].item() == float(active)
-    beta = 2.0 * 1 / 61
+    beta = 2.0 * 4 / 61
     assert metrics["pi_loss"].item() == pytest.approx(objective_loss.item() + active * beta * constraint.item(), rel=1e-5)
     # the Q heads are read with their parameters detached: the policy loss leaves no gradient on them
     assert all(p.grad is None for p in world_model.q_ensemble.parameters())
