@@ -350,3 +350,23 @@ def test_exploration_adds_noise_of_the_planned_std_and_stays_in_bounds():
     assert abs(noise.mean().item()) < 0.05 and 0.95 < noise.std().item() < 1.05
     wide = plan_with(True, 1.0).action
     assert wide.min().item() == -1.0 and wide.max().item() == 1.0  # noise of std 1 around the goal reaches both bounds
+
+
+class ActionTerminationModel(FinalActionValueModel):
+    """The latent is the last action: a first entry above 0 terminates; a terminal value of 100 for the survivors."""
+
+    def termination(self, z):
+        return 30 * z[..., :1]
+
+    def terminal_value(self, z, generator=None):
+        return th.full((*z.shape[:-1], 1), 100.0)
+
+
+def test_plans_prefer_the_terminal_value_of_surviving_sequences():
+    """A terminated sequence gets no terminal value: the plans keep the first action entry at or below 0 (the goal's 0.5
+    would terminate and lose 0.9^2 * 100 for 0.25 of reward per step)."""
+    config = MPPIConfig(horizon=2, iterations=3, num_samples=64, num_elites=8, num_pi_trajs=0, discount=0.9, episodic=True)
+    result = plan(
+        ActionTerminationModel(GOAL), th.zeros(4, 4), th.zeros(4, 2, 2), config, False, th.Generator().manual_seed(0)
+    )
+    assert th.all(result.action[:, 0] <= 0) and th.all(result.mean[:, 0] <= 0)
