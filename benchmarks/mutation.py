@@ -905,7 +905,8 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         write_results(args, mutants, coverage_path, header)
 
-    run_mutants(mutants, coverage, args, save, first)
+    chosen = [mutant for mutant in mutants if mutant.module in args.modules]  # the kept ones are the others' results
+    run_mutants(chosen, coverage, args, save, first)
     save()
     print(markdown(summary(mutants)))
     return 0
