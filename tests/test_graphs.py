@@ -196,15 +196,25 @@ def test_graph_path_reads_nothing_back_per_update_or_plan(algo):
     assert counter.total >= 4
 
 
-def test_graph_path_skips_non_finite_updates_and_raises_after_them():
-    model = on_graph_path(TDMPC2("MlpPolicy", "Pendulum-v1", seed=0, **small_kwargs())).learn(60)  # with dropout
+@pytest.mark.parametrize("algo", [TDMPC2, TDMPC])
+def test_graph_path_skips_non_finite_updates_and_raises_after_them(algo):
+    """Skipped updates leave every parameter as it was: the targets (TD-MPC: the target model's EMA) and Q scale too."""
+    kwargs = small_kwargs() if algo is TDMPC2 else dict(SMALL_TDMPC_KWARGS, target_update_interval=1)  # TDMPC2: dropout
+    model = on_graph_path(algo("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)).learn(60)
     model.replay_buffer.rewards[:] = np.nan
     before = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
-    q_scale = model.policy.world_model.q_scale.clone()
+    if algo is TDMPC:  # the target model's EMA is due at each of these updates
+        assert any(name.startswith("target_world_model.") for name in before)
+    q_scale = model.policy.world_model.q_scale.clone() if algo is TDMPC2 else None
+    buffer = model.replay_buffer
+    masses = buffer.sampling_masses.nodes.copy() if algo is TDMPC else None  # TD-MPC's buffer is prioritized
     with pytest.raises(FloatingPointError, match="in 3 of the 3 updates"):
         model.train(gradient_steps=3, batch_size=model.batch_size)
     assert all(th.equal(p, before[name]) for name, p in model.policy.named_parameters())
-    assert th.equal(model.policy.world_model.q_scale, q_scale)
+    if q_scale is not None:
+        assert th.equal(model.policy.world_model.q_scale, q_scale)
+    if masses is not None:  # nor are the windows' priorities set from the NaN value errors
+        np.testing.assert_array_equal(buffer.sampling_masses.nodes, masses)
 
 
 @pytest.mark.parametrize("algo", [TDMPC2, TDMPC])

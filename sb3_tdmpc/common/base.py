@@ -589,7 +589,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             indices = getattr(batch, "indices", None)
             values = self.whole_graphs.update(batch if indices is None else batch._replace(indices=None))
             if indices is not None:
-                self.replay_buffer.update_priorities(indices, self._pending_priorities)  # type: ignore[attr-defined]
+                self._write_graph_priorities(indices)
             metrics = (self._graph_metric_names, values)
         self._n_updates += 1
         return metrics
@@ -814,3 +814,15 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "policy.pi_optimizer"], []
+
+    def _write_graph_priorities(self, indices: np.ndarray) -> None:
+        """
+        The priorities the update's graph computed, written to the prioritized buffer in one transfer; those of an update
+        the graph skipped (non-finite losses make non-finite value errors) leave the buffer's as they were, and
+        ``train`` raises once it reads the skipped count.
+
+        :param indices: the sampled windows
+        """
+        priorities = self._pending_priorities.float().cpu().numpy()
+        if np.isfinite(priorities).all():
+            self.replay_buffer.update_priorities(indices, priorities)  # type: ignore[attr-defined]
