@@ -27,6 +27,7 @@ import ast
 import copy
 import dataclasses
 import datetime
+import difflib
 import importlib.abc
 import importlib.util
 import json
@@ -614,6 +615,64 @@ def warm_up() -> None:
     gym.make("Pendulum-v1").reset(seed=0)
 
 
+def sources_path(coverage_path: Path) -> Path:
+    """:return: the file beside a coverage file that holds the target sources its line numbers refer to"""
+    return coverage_path.with_name(coverage_path.stem + "_sources.json")
+
+
+def current_sources() -> dict[str, str]:
+    """:return: the text of each target module, by the path the coverage records name it by"""
+    return {str(module_path(module)): module_path(module).read_text() for module in TARGETS}
+
+
+def line_mapping(old: str, new: str) -> dict[int, int]:
+    """:return: old line number -> new line number of the lines ``new`` keeps unchanged from ``old`` (1-based)"""
+    matcher = difflib.SequenceMatcher(None, old.splitlines(), new.splitlines(), autojunk=False)
+    return {a + 1 + k: b + 1 + k for a, b, size in matcher.get_matching_blocks() for k in range(size)}
+
+
+def remapped_coverage(coverage: dict[str, Any], recorded: dict[str, str], current: dict[str, str]) -> dict[str, Any]:
+    """
+    :param recorded: the sources the coverage was traced on
+    :param current: the sources now
+    :return: the coverage with the line numbers of the unchanged lines of changed files moved to where they are now;
+        changed and new lines keep no record (a test traced again with ``--add-tests`` records them)
+    """
+    mappings = {path: line_mapping(recorded[path], text) for path, text in current.items() if recorded.get(path) != text}
+    remapped = {}
+    for nodeid, record in coverage.items():
+        lines = dict(record["lines"])
+        for path, mapping in mappings.items():
+            if path in lines:
+                lines[path] = sorted(mapping[line] for line in lines[path] if line in mapping)
+        remapped[nodeid] = {**record, "lines": lines}
+    return remapped
+
+
+def follow_source_changes(coverage_path: Path) -> None:
+    """
+    Keep a coverage file's line numbers on the current target sources: where a target changed since it was traced,
+    move the records of its unchanged lines and say which files changed. A coverage file without its sources is taken
+    to be of the current ones.
+    """
+    recorded_path, current = sources_path(coverage_path), current_sources()
+    if not recorded_path.exists():
+        print(f"{coverage_path.name} has no record of the sources it was traced on: taken to be the current ones")
+        recorded_path.write_text(json.dumps(current))
+        return
+    recorded = json.loads(recorded_path.read_text())
+    changed = sorted(Path(path).name for path, text in current.items() if recorded.get(path) != text)
+    if changed:
+        coverage = remapped_coverage(json.loads(coverage_path.read_text()), recorded, current)
+        coverage_path.write_text(json.dumps(coverage))
+        recorded_path.write_text(json.dumps(current))
+        print(
+            f"coverage moved to the current lines of {', '.join(changed)}; their changed lines are covered only by "
+            "tests traced again (--add-tests)",
+            flush=True,
+        )
+
+
 # ------------------------------------------------------------------------------------------------------ scheduling
 
 
@@ -887,6 +946,8 @@ def main(argv: list[str] | None = None) -> int:
             start = time.perf_counter()
             run_coverage(args.test_files, files, coverage_path, Path(scratch) / "coverage.log")
             print(f"  {time.perf_counter() - start:.0f} s", flush=True)
+            sources_path(coverage_path).write_text(json.dumps(current_sources()))
+        follow_source_changes(coverage_path)
         if args.add_tests:
             print(f"coverage of {len(args.add_tests)} added tests...", flush=True)
             added = Path(scratch) / "added.json"

@@ -409,6 +409,15 @@ def test_mutation_coverage_merge_test_order_and_exit_codes():
     ]  # fmt: skip
 
 
+def test_mutation_coverage_follows_the_unchanged_lines_of_a_changed_source():
+    mutation = load_benchmark("mutation")
+    old, new = "a\nb\nc\nd\n", "a\nnew\nb\nC\nd\n"  # a line added after line 1, line 3 changed
+    assert mutation.line_mapping(old, new) == {1: 1, 2: 3, 4: 5}
+    coverage = {"t": {"seconds": 1.0, "passed": True, "lines": {"m.py": [1, 2, 3, 4], "other.py": [2]}}}
+    moved = mutation.remapped_coverage(coverage, {"m.py": old, "other.py": "x\ny\n"}, {"m.py": new, "other.py": "x\ny\n"})
+    assert moved["t"]["lines"] == {"m.py": [1, 3, 5], "other.py": [2]}  # the changed line has no record left
+
+
 def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_survivors(tmp_path):
     """benchmarks/mutation.py on two lines of two_hot and symlog, against tests/test_math.py."""
     output = tmp_path / "mutation.json"
