@@ -478,3 +478,43 @@ def test_spaces_and_foreign_files_are_clear_errors(tmp_path):
     TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs()).save(tmp_path / "tdmpc2")
     with pytest.raises(ValueError, match="is not a TDMPC policy"):
         TDMPC.load(tmp_path / "tdmpc2")
+
+
+def test_update_of_dict_observations_rolls_out_from_the_first_step_of_each_window():
+    """TD-MPC's consistency loss of Dict windows: step 0 of every key encoded and rolled out, against the target
+    encoder's steps 1..H (a sum over the window's steps, rho-weighted, averaged over the windows)."""
+    th.manual_seed(0)
+    model = TDMPC("MultiInputPolicy", DictObsEnv(), gamma=0.95, **small_tdmpc_kwargs())
+    model.policy.target_world_model.load_state_dict(model.policy.world_model.state_dict())
+    for p in model.policy.target_world_model.parameters():
+        p.data.add_(0.1 * th.randn_like(p))  # a target encoder of its own
+    H, B = 3, 5
+    rng = np.random.default_rng(0)
+    observations = {key: th.tensor(rng.normal(size=(H + 1, B, 2)), dtype=th.float32) for key in ("goal", "position")}
+    actions = th.tensor(rng.uniform(0, 1, size=(H, B, 2)), dtype=th.float32)
+    batch = random_windows(H, B)._replace(
+        observations=observations, actions=actions, planner_means=th.zeros(H, B, 2), planner_stds=th.ones(H, B, 2)
+    )
+    model_, target = model.policy.world_model, model.policy.target_world_model
+    with th.no_grad():
+        target_next_z = target.encode({key: value[1:] for key, value in observations.items()})
+        z = model_.encode({key: value[0] for key, value in observations.items()})
+        consistency = th.zeros(B)
+        for t in range(H):
+            z = model_.next(z, actions[t])
+            consistency += model.rho**t * (z - target_next_z[t]).pow(2).mean(-1)
+    model.policy.set_training_mode(True)
+    logged = model._update(batch)
+    assert logged["consistency_loss"].item() == pytest.approx(consistency.mean().item(), rel=1e-4)
+
+
+def test_discrete_observations_are_one_hot_in_the_update():
+    """Windows of Discrete observations are one-hot encoded over their two leading dimensions (time, window)."""
+    space = spaces.Discrete(4, start=1)
+    env = gym.wrappers.TransformObservation(gym.make("Pendulum-v1"), lambda obs: space.sample(), space)
+    model = TDMPC("MlpPolicy", env, seed=0, **small_tdmpc_kwargs(learning_starts=40))
+    model.learn(60)
+    assert model._n_updates > 0
+    windows = model.replay_buffer.sample(5)
+    horizon = windows.actions.shape[0]
+    assert model.policy.preprocess(windows.observations, leading_dims=2).shape == (horizon + 1, 5, 4)
