@@ -14,7 +14,15 @@ stratified bootstrap confidence interval (seeds resampled within each task), as 
 ``--steps`` counts what the published curves count: simulator steps for TD-MPC (agent steps x action repeat), agent
 steps at action repeat 2 for TD-MPC2. ``--plot-only`` reports the latest ``--seeds`` runs of each task already in the
 log folder. Writes ``benchmarks/results/replication_<algo>.json`` (``--output``) with the machine, the versions and the
-commands.
+commands, and the seed of each run.
+
+``--merge FILE`` keeps the runs of an earlier report (a results file this script wrote) whose run folders are not in
+the log folder: their evaluations, stored in the file, join the runs found on disk (a recorded run of the same folder
+or seed as one on disk is left out), and the report names the date and machine they came from. Seeds trained on
+different machines or days are reported together that way:
+
+    python benchmarks/replication.py --algo tdmpc --seeds 3 --plot-only \\
+        --merge benchmarks/results/replication_tdmpc.json
 """
 
 import argparse
@@ -36,6 +44,7 @@ from sb3_tdmpc import compare
 from sb3_tdmpc.common.hardware import machine_summary
 from sb3_tdmpc.envs import dmc_id
 from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT
+from sb3_tdmpc.run_folders import saved_yaml
 from sb3_tdmpc.version import __version__
 from sb3_tdmpc.zoo import HYPERPARAMS_DIR
 
@@ -78,12 +87,27 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     compare.add_ray_arguments(parser)
     parser.add_argument("--plot-only", action="store_true", help="do not train: report the latest --seeds runs in -f")
     parser.add_argument("--output", type=Path, help="JSON file (default benchmarks/results/replication_<algo>.json)")
+    parser.add_argument(
+        "--merge",
+        type=Path,
+        metavar="FILE",
+        help="an earlier report of this script: its runs that are not in -f are kept (their stored evaluations)",
+    )
     args = parser.parse_args(argv)
     compare.check_ray_settings(parser, args)
     if args.ray_address is not None and args.plot_only:
         parser.error("--ray-address trains the runs; --plot-only trains nothing")
     args.tasks = args.tasks or DEFAULT_TASKS[args.algo]
     args.steps = args.steps or DEFAULT_STEPS[args.algo]
+    if args.merge is not None:
+        if not args.merge.is_file():
+            parser.error(f"--merge {args.merge}: no such file (a results file written by benchmarks/replication.py)")
+        recorded = json.loads(args.merge.read_text())
+        if recorded.get("algo") != args.algo or "tasks" not in recorded:
+            parser.error(
+                f"--merge {args.merge}: not a replication report of --algo {args.algo} (its algo is {recorded.get('algo')!r})"
+            )
+        args.recorded = recorded
     return args
 
 
@@ -182,8 +206,67 @@ def published_steps(paper: compare.Curves, budget: int) -> list[int]:
     return [int(step) for step in paper.timesteps if 0 < step <= budget]
 
 
-def task_report(args: argparse.Namespace, task: str, runs: dict[str, list[Path]]) -> dict:
+def run_seed(path: Path) -> int | None:
+    """:return: the seed a zoo run trained with (its ``args.yml``), None if it recorded none"""
+    seed = saved_yaml(path, "args.yml").get("seed")
+    return seed if isinstance(seed, int) else None
+
+
+def recorded_runs(recorded: dict | None, task: str, algo: str, names: list[str], seeds: list[int | None]) -> dict:
     """
+    :param recorded: an earlier report of this script (``--merge``), or None
+    :param names: the portable names of the runs of ``algo`` found on disk
+    :param seeds: their seeds
+    :return: the runs of ``algo`` on ``task`` in ``recorded`` that are not on disk (neither the same folder nor the
+        same seed): ``runs``, ``seeds``, ``action_repeats``, ``origins`` (each run's date, machine, versions and
+        command) and their ``curves`` (empty lists if there are none)
+    """
+    kept: dict = {"runs": [], "seeds": [], "action_repeats": [], "origins": [], "rows": []}
+    report = (recorded or {}).get("tasks", {}).get(task)
+    if not report or algo not in report.get("ours", {}):
+        return {**kept, "curves": None}
+    ours = report["ours"][algo]
+    count = len(ours["per_seed"])
+    run_names = report["runs"][algo]
+    run_seeds = report.get("seeds", {}).get(algo, [None] * count)
+    origins = report.get("origins", {}).get(algo, [origin(recorded)] * count)
+    for index in range(count):
+        if run_names[index] in names or (run_seeds[index] is not None and run_seeds[index] in seeds):
+            continue
+        kept["runs"].append(run_names[index])
+        kept["seeds"].append(run_seeds[index])
+        kept["action_repeats"].append(report["action_repeats"][algo][index])
+        kept["origins"].append(origins[index])
+        kept["rows"].append([np.nan if value is None else value for value in ours["per_seed"][index]])
+    rows = kept.pop("rows")
+    scores = np.array(rows, dtype=float).reshape(len(rows), len(ours["steps"]))
+    curves = compare.Curves(algo, np.array(ours["steps"], dtype=np.int64), scores) if rows else None
+    return {**kept, "curves": curves}
+
+
+def merge_curves(label: str, parts: list[compare.Curves]) -> compare.Curves:
+    """:return: the runs of every part on the union of their evaluation steps (NaN where a run has no evaluation)"""
+    steps = np.unique(np.concatenate([part.timesteps for part in parts]))
+    table = np.full((sum(len(part.scores) for part in parts), len(steps)), np.nan)
+    row = 0
+    for part in parts:
+        table[row : row + len(part.scores), np.searchsorted(steps, part.timesteps)] = part.scores
+        row += len(part.scores)
+    return compare.Curves(label, steps, table)
+
+
+def origin(record: dict) -> dict:
+    """:return: where a report's runs were read: its date, machine, versions and command"""
+    return {key: record.get(key) for key in ("date", "machine", "versions", "command")}
+
+
+def task_report(
+    args: argparse.Namespace, task: str, runs: dict[str, list[Path]], here: dict, recorded: dict | None = None
+) -> dict:
+    """
+    :param runs: per algorithm the run folders found on disk (possibly none where ``recorded`` has runs)
+    :param here: the ``origin`` of the runs found on disk (this report)
+    :param recorded: an earlier report whose runs not on disk are kept (``--merge``)
     :return: per algorithm the per-seed scores at the published evaluation points (interpolated between our
         evaluations, which fall on them when eval_freq divides them), the authors' per-seed scores, and whether our
         mean lies within the authors' seeds at each point
@@ -191,14 +274,35 @@ def task_report(args: argparse.Namespace, task: str, runs: dict[str, list[Path]]
     namespace = compare.parse_args(compare_argv(args, task))
     paper_dir = compare.paper_results_dir(namespace)
     assert paper_dir is not None, "the published curves are shipped with the package"
-    action_repeats = {algo: [compare.run_action_repeat(path, namespace.env) for path in paths] for algo, paths in runs.items()}
-    axis = compare.step_axis(namespace, task, action_repeats, [PAPER_CURVES[args.algo]])
-    report: dict = {"paper": {}, "ours": {}, "runs": {}}
+    log_folder = Path(args.log_folder)
+    report: dict = {"paper": {}, "ours": {}, "runs": {}, "seeds": {}, "origins": {}}
+    action_repeats, kept = {}, {}
     for algo, paths in runs.items():
-        scales = [axis.run_scale(repeat) for repeat in action_repeats[algo]]
-        curves = compare.load_curves(algo, paths, "reward", scales, pad=True)
+        names = [compare.portable_path(path, log_folder) for path in paths]
+        seeds = [run_seed(path) for path in paths]
+        kept[algo] = recorded_runs(recorded, task, algo, names, seeds)
+        action_repeats[algo] = [compare.run_action_repeat(path, namespace.env) for path in paths] + kept[algo][
+            "action_repeats"
+        ]
+        report["runs"][algo] = names + kept[algo]["runs"]
+        report["seeds"][algo] = seeds + kept[algo]["seeds"]
+        report["origins"][algo] = [here] * len(paths) + kept[algo]["origins"]
+        if not report["runs"][algo]:
+            raise FileNotFoundError(f"No {algo} run for {task}: none in {log_folder / algo}, none recorded")
+    axis = compare.step_axis(namespace, task, action_repeats, [PAPER_CURVES[args.algo]])
+    if recorded is not None and recorded["tasks"].get(task, {}).get("step_unit", axis.unit) != axis.unit:
+        raise ValueError(
+            f"--merge: the recorded {task} steps count {recorded['tasks'][task]['step_unit']} steps, ours {axis.unit}"
+        )
+    for algo, paths in runs.items():
+        parts = []
+        if paths:
+            scales = [axis.run_scale(repeat) for repeat in action_repeats[algo][: len(paths)]]
+            parts.append(compare.load_curves(algo, paths, "reward", scales, pad=True))
+        if kept[algo]["curves"] is not None:
+            parts.append(kept[algo]["curves"])
+        curves = merge_curves(algo, parts)
         report["ours"][algo] = {"steps": curves.timesteps.tolist(), "per_seed": json_values(curves.scores)}
-        report["runs"][algo] = [compare.portable_path(path, Path(args.log_folder)) for path in paths]
     for paper_algo in dict.fromkeys([PAPER_CURVES[args.algo], *args.baselines]):
         paper = compare.load_paper_curves(paper_dir, paper_algo, task, "reward", axis.paper_scale(paper_algo))
         if paper is not None:
@@ -297,27 +401,30 @@ def iqm_cell(value: dict | None) -> str:
     return "not reached" if value is None else f"{value['iqm']:.3f} [{value['ci'][0]:.3f}, {value['ci'][1]:.3f}]"
 
 
+def disk_runs(namespace: argparse.Namespace, allow_none: bool) -> dict[str, list[Path]]:
+    """
+    :param namespace: the task's ``compare`` arguments
+    :param allow_none: an algorithm may have no run on disk (its runs come from ``--merge``)
+    :return: per algorithm its latest ``--seeds`` runs with evaluations in the log folder
+    """
+    runs = {}
+    for algo in namespace.algos:
+        try:
+            runs.update(
+                compare.latest_runs(argparse.Namespace(**{**vars(namespace), "algos": [algo]}), EnvironmentName(namespace.env))
+            )
+        except FileNotFoundError:
+            if not allow_none:
+                raise
+            runs[algo] = []
+    return runs
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    commands, reports = {}, {}
-    for task in args.tasks:
-        task_argv = compare_argv(args, task)
-        command = [sys.executable, "-m", "sb3_tdmpc.compare", *task_argv]
-        commands[task] = shlex.join(["python", "-m", "sb3_tdmpc.compare", *task_argv])
-        print(f"=== {task}: {commands[task]}", flush=True)
-        subprocess.run(command, check=True)
-        namespace = compare.parse_args(task_argv)
-        runs = compare.latest_runs(namespace, EnvironmentName(namespace.env))
-        reports[task] = task_report(args, task, runs)
-    sources = [f"ours:{algo}" for algo in [args.algo, *args.baselines]] + ["paper"]
-    aggregated = aggregate(reports, sources)
-    print_tables(args, reports, aggregated)
-
-    output = args.output or RESULTS_DIR / f"replication_{args.algo}.json"
-    output.parent.mkdir(parents=True, exist_ok=True)
-    result = {
-        "command": shlex.join(["python", "benchmarks/replication.py", *(sys.argv[1:] if argv is None else argv)]),
-        "compare_commands": commands,
+    recorded = getattr(args, "recorded", None)
+    command_line = shlex.join(["python", "benchmarks/replication.py", *(sys.argv[1:] if argv is None else argv)])
+    here = {
         "date": datetime.date.today().isoformat(),
         "machine": machine_summary(),
         "versions": {
@@ -325,6 +432,30 @@ def main(argv: list[str] | None = None) -> None:
             "sb3_tdmpc": __version__,
             "stable_baselines3": stable_baselines3.__version__,
         },
+        "command": command_line,
+    }
+    commands, reports = {}, {}
+    for task in args.tasks:
+        task_argv = compare_argv(args, task)
+        command = [sys.executable, "-m", "sb3_tdmpc.compare", *task_argv]
+        commands[task] = shlex.join(["python", "-m", "sb3_tdmpc.compare", *task_argv])
+        print(f"=== {task}: {commands[task]}", flush=True)
+        if not (args.plot_only and recorded is not None):  # compare's own plot would leave the recorded runs out
+            subprocess.run(command, check=True)
+        namespace = compare.parse_args(task_argv)
+        reports[task] = task_report(args, task, disk_runs(namespace, allow_none=recorded is not None), here, recorded)
+    sources = [f"ours:{algo}" for algo in [args.algo, *args.baselines]] + ["paper"]
+    aggregated = aggregate(reports, sources)
+    print_tables(args, reports, aggregated)
+
+    output = args.output or RESULTS_DIR / f"replication_{args.algo}.json"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    result = {
+        "command": command_line,
+        "compare_commands": commands,
+        "date": here["date"],
+        "machine": here["machine"],
+        "versions": here["versions"],
         "algo": args.algo,
         "baselines": args.baselines,
         "budget_steps": args.steps,

@@ -484,6 +484,7 @@ def replication_page(results: dict[str, Json]) -> list[str]:
     for name, result in results.items():
         algos = [result["algo"], *result["baselines"]]
         lines += [f".. rubric:: {result['algo']} against its published curves (``{name}.json``)", "", *provenance(result)]
+        lines += run_origins_text(result)
         lines += [
             f"Budget: {result['budget_steps']:,} steps. Eval return: mean [min, max] (n = seeds) over our runs and "
             "over the authors' seeds.",
@@ -514,6 +515,31 @@ def replication_page(results: dict[str, Json]) -> list[str]:
             lines += ["Interquartile mean of score / 1000 over tasks and seeds [95% stratified bootstrap interval]:", ""]
             lines += list_table(["step", *sources], rows)
         lines += image(name, f"{result['algo']} and its baselines beside the published curves, per task")
+    return lines
+
+
+def run_origins_text(result: Json) -> list[str]:
+    """
+    The runs of a replication report read from an earlier report (``--merge``), grouped by the report they came from:
+    its date, machine and command; nothing where every run was read from the log folder of this report.
+    """
+    groups: dict[str, tuple[Json, list[str]]] = {}
+    for task, report in result["tasks"].items():
+        for algo, origins in report.get("origins", {}).items():
+            seeds = report.get("seeds", {}).get(algo, [None] * len(origins))
+            for origin, seed, run in zip(origins, seeds, report["runs"][algo], strict=True):
+                if origin.get("command") == result.get("command") and origin.get("date") == result.get("date"):
+                    continue
+                key = json.dumps(origin, sort_keys=True)
+                label = f"{algo} {task} " + (f"seed {seed}" if seed is not None else f"``{run}``")
+                groups.setdefault(key, (origin, []))[1].append(label)
+    lines = []
+    for origin, labels in groups.values():
+        lines += [
+            f"Read from an earlier report (the evaluations it stored): {', '.join(labels)}; that report was made on "
+            f"{origin.get('date') or NOT_RECORDED}, machine: {machine_text(origin)}, command ``{origin.get('command')}``.",
+            "",
+        ]
     return lines
 
 

@@ -8,6 +8,7 @@ import importlib.util
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -334,6 +335,54 @@ def test_replication_report_uses_the_seeds_that_reached_each_point(tmp_path, cap
     assert "not reached" in page
     pages.plot_replication(result, tmp_path / "replication.png")  # a mean over the seeds that reached each point
     assert (tmp_path / "replication.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_replication_report_merges_the_runs_of_an_earlier_report(tmp_path, capsys, monkeypatch):
+    replication = load_benchmark("replication")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    for run_id, returns in enumerate([[300.0, 900.0], [500.0, 950.0]], start=1):  # seeds 0 and 1
+        write_replication_run(logs, "tdmpc", run_id, "cup-catch", returns, repeat=4)
+        write_replication_run(logs, "sac", run_id, "cup-catch", [10.0, 20.0], repeat=4)
+    arguments = ["--algo", "tdmpc", "--tasks", "cup-catch", "--seeds", "3", "-f", str(logs), "--plot-only"]
+    replication.main([*arguments, "--output", "earlier.json"])
+    earlier = json.loads(Path("earlier.json").read_text())
+    assert earlier["tasks"]["cup-catch"]["seeds"] == {"tdmpc": [0, 1], "sac": [0, 1]}
+    # the log folder is gone; seed 2 is trained, and seed 0 again (it replaces the recorded seed 0)
+    shutil.rmtree(logs)
+    write_replication_run(logs, "tdmpc", 3, "cup-catch", [100.0, 800.0], repeat=4)  # seed 2
+    write_replication_run(logs, "tdmpc", 1, "cup-catch", [350.0, 920.0], repeat=4)  # seed 0
+    with pytest.raises(subprocess.CalledProcessError):  # without --merge, compare finds no SAC run
+        replication.main([*arguments, "--output", "merged.json"])
+    replication.main([*arguments, "--output", "merged.json", "--merge", "earlier.json"])
+    result = json.loads(Path("merged.json").read_text())
+    report = result["tasks"]["cup-catch"]
+    assert report["seeds"] == {"tdmpc": [0, 2, 1], "sac": [0, 1]}
+    assert report["ours"]["tdmpc"]["at_published_steps"] == [[350.0, 920.0], [100.0, 800.0], [500.0, 950.0]]
+    assert report["ours"]["sac"]["at_published_steps"] == [[10.0, 20.0], [10.0, 20.0]]
+    assert report["action_repeats"] == {"tdmpc": [4, 4, 4], "sac": [4, 4]}
+    assert [origin["command"] for origin in report["origins"]["tdmpc"]] == [
+        result["command"],
+        result["command"],
+        earlier["command"],
+    ]
+    assert report["mean_within_authors_seeds"]["tdmpc"] == [True, False]  # 316.7 in [31, 870]; 890 below 891
+    assert "| cup-catch | 40,000 | 890 [800, 950] (n=3) | 20 [20, 20] (n=2) |" in capsys.readouterr().out
+    pages = load_benchmark("results_pages")
+    page = "\n".join(pages.replication_page({"replication_tdmpc": result}))
+    assert "Read from an earlier report (the evaluations it stored): tdmpc cup-catch seed 1, sac cup-catch seed 0, " in page
+    assert f"``{earlier['command']}``" in page
+    # a merge of the merged report keeps where each run came from
+    replication.main([*arguments, "--output", "again.json", "--merge", "merged.json"])
+    again = json.loads(Path("again.json").read_text())["tasks"]["cup-catch"]
+    assert again["seeds"] == report["seeds"] and again["origins"]["tdmpc"][2]["command"] == earlier["command"]
+    with pytest.raises(SystemExit):
+        replication.main([*arguments, "--merge", "missing.json"])
+    Path("other.json").write_text(json.dumps({**earlier, "algo": "tdmpc2"}))
+    with pytest.raises(SystemExit):
+        replication.main([*arguments, "--merge", "other.json"])
+    err = capsys.readouterr().err
+    assert "--merge missing.json: no such file" in err and "not a replication report of --algo tdmpc" in err
 
 
 def test_curves_of_runs_of_different_lengths_truncate_or_pad(tmp_path):
