@@ -137,6 +137,13 @@ TEST_FILES = [
 _TWO_HOT_LOWER = "lower = position.floor().nan_to_num(0.0).clamp(0, num_bins - 1)"
 _CHOSEN_ELITE = "action = elite_actions[0].gather(1, chosen[:, :, None].expand(-1, -1, action_dim)).squeeze(1)"
 _PRIOR_ROLLOUT_STEP = "if t < horizon - 1:"
+_ACCEPTANCE = "acceptance = self.n_valid_windows / n_candidates"
+_REJECTION_FIRST = "if batch_size / acceptance < n_candidates:"
+_ROUND_SIZE = "n_draw = math.ceil(1.2 * n_missing / acceptance) + 8"
+_SAME_DRAW = "a cost of the draw only: rejection and enumeration both draw uniformly among the valid windows"
+_TREE_CAPACITY = "self.capacity = 1 << max(0, (capacity - 1).bit_length())"
+_MORE_LEAVES = "a larger power of two: the extra leaves stay 0, so no sum, maximum or prefix search changes"
+_ANY_NEGATIVE = "NumPy reads any negative size in reshape as the one to infer: reshape(-2) is reshape(-1)"
 # (module, stripped source line, original, mutated[, column]) -> why the change cannot alter behaviour.
 EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str] = {
     ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "num_bins - 1", "num_bins + 1"): (
@@ -181,6 +188,59 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
     ("sb3_tdmpc.common.distributional", _TWO_HOT_LOWER, "0.0", "1.0"): (
         "only a NaN target reaches it, whose weights are NaN at any index: the loss is NaN and the update raises either way"
     ),
+    # The window draw: rejection rounds of uniform candidates, then uniform enumeration of the valid windows for the
+    # windows still missing. Both draw uniformly among the valid windows, so how many candidates a round draws, how
+    # many rounds run and which of the two is tried first change the cost, not the distribution of the batch.
+    ("sb3_tdmpc.common.buffers", _ACCEPTANCE, "self.n_valid_windows / n_candidates", "self.n_valid_windows * n_candidates"): (
+        _SAME_DRAW
+    ),
+    (
+        "sb3_tdmpc.common.buffers",
+        _REJECTION_FIRST,
+        "batch_size / acceptance < n_candidates",
+        "batch_size / acceptance <= n_candidates",
+    ): (_SAME_DRAW),
+    ("sb3_tdmpc.common.buffers", _REJECTION_FIRST, "batch_size / acceptance", "batch_size * acceptance"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", _ROUND_SIZE, "1.2", "2.2"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", _ROUND_SIZE, "8", "9"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", _ROUND_SIZE, "1.2 * n_missing", "1.2 / n_missing"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", _ROUND_SIZE, "1.2 * n_missing / acceptance", "1.2 * n_missing * acceptance"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", "if n_missing == 0:", "n_missing == 0", "n_missing != 0"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", "if n_missing == 0:", "0", "1"): _SAME_DRAW,
+    ("sb3_tdmpc.common.buffers", "if n_missing > 0:", "n_missing > 0", "n_missing >= 0"): (
+        "with nothing missing the enumeration draws 0 windows: the same batch"
+    ),
+    # The segment trees: leaves past the capacity asked for stay 0, nodes past 2 * capacity are never read.
+    ("sb3_tdmpc.common.prioritized", _TREE_CAPACITY, "capacity - 1", "capacity + 1"): _MORE_LEAVES,
+    ("sb3_tdmpc.common.prioritized", _TREE_CAPACITY, "0", "1"): _MORE_LEAVES,
+    ("sb3_tdmpc.common.prioritized", "self.nodes = np.zeros(2 * self.capacity, dtype=np.float64)", "2", "3"): (
+        "nodes past 2 * capacity are never read or written"
+    ),
+    (
+        "sb3_tdmpc.common.prioritized",
+        "return self.nodes[np.asarray(leaves) + self.capacity]",
+        "np.asarray(leaves) + self.capacity",
+        "np.asarray(leaves) - self.capacity",
+    ): ("the nodes array has 2 * capacity entries: index leaf - capacity (negative) is the entry leaf + capacity"),
+    (
+        "sb3_tdmpc.common.prioritized",
+        "nodes = np.asarray(leaves, dtype=np.int64).reshape(-1) + self.capacity",
+        "1",
+        "2",
+    ): _ANY_NEGATIVE,
+    ("sb3_tdmpc.common.prioritized", "indices = np.asarray(indices, dtype=np.int64).reshape(-1)", "1", "2"): _ANY_NEGATIVE,
+    (
+        "sb3_tdmpc.common.prioritized",
+        "priorities = np.asarray(priorities, dtype=np.float64).reshape(-1)",
+        "1",
+        "2",
+    ): _ANY_NEGATIVE,
+    (
+        "sb3_tdmpc.common.prioritized",
+        "probabilities = self.sampling_masses[window_ids] / total_mass",
+        "self.sampling_masses[window_ids] / total_mass",
+        "self.sampling_masses[window_ids] * total_mass",
+    ): ("the importance weights are divided by their largest: a constant factor on every probability cancels"),
 }
 
 # (module, stripped source line) -> what the tests of the default budget cannot see of the mutants of that line, for
@@ -886,6 +946,11 @@ def earlier_commands(path: Path, fresh: bool) -> list[str]:
     return [*data.get("earlier_commands", []), data["command"]]
 
 
+def mutant_key(mutant: Mutant) -> tuple[str, str, str, str, int]:
+    """:return: what identifies a mutant across runs: its module, function, change and index in the module"""
+    return (mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index)
+
+
 def load_previous(path: Path) -> dict[tuple[str, str, str, str, int], Mutant]:
     if not path.exists():
         return {}
@@ -895,7 +960,7 @@ def load_previous(path: Path) -> dict[tuple[str, str, str, str, int], Mutant]:
         if any(field.name not in record for field in dataclasses.fields(Mutant)):
             continue  # written by another version of this script: run again
         mutant = Mutant(**{field.name: record[field.name] for field in dataclasses.fields(Mutant)})
-        previous[(mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index)] = mutant
+        previous[mutant_key(mutant)] = mutant
     return previous
 
 
@@ -921,20 +986,29 @@ def main(argv: list[str] | None = None) -> int:
 
     previous = {} if args.fresh else load_previous(args.output)
     mutants: list[Mutant] = []
+    left_out: list[Mutant] = []  # the results of the mutants --only-lines or --max-mutants leave out this time stay
     for module in args.modules:
         found = enumerate_mutants(module, TARGETS[module])
+        every = found
         if args.only_lines:
             ranges = [[int(value) for value in part.split("-")] for part in args.only_lines.split(",")]
             found = [mutant for mutant in found if any(span[0] <= mutant.line <= span[-1] for span in ranges)]
         if args.max_mutants is not None and len(found) > args.max_mutants:
             found = sorted(random.Random(args.seed).sample(found, args.max_mutants), key=lambda mutant: mutant.index)
+        chosen_keys = {mutant_key(mutant) for mutant in found}
+        left_out += [
+            previous[mutant_key(mutant)]
+            for mutant in every
+            if mutant_key(mutant) not in chosen_keys and mutant_key(mutant) in previous
+        ]
         for mutant in found:
-            done = previous.get((mutant.module, mutant.function, mutant.original, mutant.mutated, mutant.index))
+            done = previous.get(mutant_key(mutant))
             rerun = ("pending", "error", "survived", "not covered") if args.rerun_survivors else ("pending", "error")
             mutants.append(done if done is not None and done.status not in rerun else mutant)
     to_run = [mutant for mutant in mutants if mutant.status == "pending"]
     print(f"{len(mutants)} mutants in {len(args.modules)} modules ({len(to_run)} to run)")
     kept = [mutant for mutant in previous.values() if mutant.module not in args.modules]  # other modules' results stay
+    kept += left_out
     mutants = sorted(mutants + kept, key=lambda mutant: (list(TARGETS).index(mutant.module), mutant.index))
 
     coverage_path = args.coverage or args.output.with_name(args.output.stem + "_coverage.json")
@@ -966,7 +1040,9 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         write_results(args, mutants, coverage_path, header)
 
-    chosen = [mutant for mutant in mutants if mutant.module in args.modules]  # the kept ones are the others' results
+    # the kept ones are the other modules' results and those left out by --only-lines / --max-mutants: not run
+    kept_ids = {id(mutant) for mutant in kept}
+    chosen = [mutant for mutant in mutants if id(mutant) not in kept_ids]
     run_mutants(chosen, coverage, args, save, first)
     save()
     print(markdown(summary(mutants)))

@@ -489,6 +489,14 @@ def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_surv
     assert row["equivalent"] == 3 and row["score"] == 0.4 and row["score_without_equivalent"] == 1.0
     assert data["machine"]["cpus"] == os.cpu_count() and data["versions"]["sb3_tdmpc"]
     assert "| sb3_tdmpc.common.distributional | 5 | 2 |" in result.stdout
+    # a run of fewer lines keeps the results of the lines it leaves out
+    command = [sys.executable, "benchmarks/mutation.py", "--modules", "sb3_tdmpc.common.distributional", "--test-files"]
+    command += [*tests, "--only-lines", "14", "--output", str(output), "--rerun-survivors"]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "(0 to run)" in result.stdout  # line 14's mutant was killed: nothing to rerun
+    again = json.loads(output.read_text())
+    assert [(m["line"], m["status"]) for m in again["mutants"]] == [(m["line"], m["status"]) for m in data["mutants"]]
     # a coverage file naming a test that no longer exists: the mutant's run says nothing of it, an error (not a kill)
     stale = tmp_path / "stale_coverage.json"
     covered = {str(ROOT / "sb3_tdmpc" / "common" / "distributional.py"): [14]}

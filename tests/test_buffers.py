@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from scipy import stats
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -68,8 +69,13 @@ def expected_windows(n_added: int, length: int, n_envs: int, horizon: int, ends:
     }
 
 
-def check_and_decode(samples: SequenceReplayBufferSamples, horizon: int, ends: Ends, timeouts_are_terminations=False):
-    """Assert that every window is a consistent sequence and return its (start step, env) pairs."""
+def check_and_decode(
+    samples: SequenceReplayBufferSamples, horizon: int, ends: Ends, timeouts_are_terminations=False, keep_repeats=False
+):
+    """
+    Assert that every window is a consistent sequence and return its (start step, env) pairs: a set, or with
+    ``keep_repeats`` a list of one pair per window of the batch.
+    """
     obs = samples.observations.numpy()
     batch_size = obs.shape[1]
     assert obs.shape == (horizon + 1, batch_size, 3)
@@ -97,7 +103,8 @@ def check_and_decode(samples: SequenceReplayBufferSamples, horizon: int, ends: E
     terminal_kinds = {"term", "trunc"} if timeouts_are_terminations else {"term"}
     expected_terms = np.array([[ends.get((t, e)) in terminal_kinds for t, e in zip(row, envs, strict=True)] for row in steps])
     np.testing.assert_array_equal(samples.terminations[..., 0].numpy(), expected_terms)
-    return set(zip(starts.tolist(), envs.tolist(), strict=True))
+    pairs = list(zip(starts.tolist(), envs.tolist(), strict=True))
+    return pairs if keep_repeats else set(pairs)
 
 
 def sampled_windows(buffer, n_batches: int, batch_size: int, horizon: int, ends: Ends, **kwargs) -> set[tuple[int, int]]:
@@ -204,6 +211,38 @@ def test_n_envs_columns_are_independent():
     assert set(counts) == expected
     # Uniform over valid windows: 12000 draws over 11 windows, about 1091 each in expectation
     assert min(counts.values()) > 950 and max(counts.values()) < 1250
+
+
+def test_rejection_sampling_is_uniform_over_the_windows_of_every_env():
+    np.random.seed(12)
+    horizon, n_envs = 3, 3
+    ends: Ends = {(7, 0): "term", (12, 1): "trunc", (20, 2): "term"}
+    buffer = make_buffer(40 * n_envs, n_envs=n_envs, horizon=horizon)
+    fill(buffer, 0, 30, ends)
+    expected = sorted(expected_windows(30, 40, n_envs, horizon, ends))
+    assert buffer.n_valid_windows == len(expected) == 78
+    batch_size = 16  # 16 / acceptance (78 / 84) < 84 candidates: drawn by rejection, not enumerated
+    counts = dict.fromkeys(expected, 0)
+    for _ in range(800):
+        samples = buffer.sample(batch_size)
+        assert samples.observations.shape[1] == batch_size
+        for window in check_and_decode(samples, horizon, ends, keep_repeats=True):
+            counts[window] += 1
+    assert len(counts) == len(expected)  # nothing else was drawn
+    observed = np.array(list(counts.values()))
+    assert observed.min() > 0  # the first window of each episode segment and of each env included
+    assert stats.chisquare(observed).pvalue > 1e-3
+
+
+def test_enumeration_alone_draws_exactly_the_batch():
+    np.random.seed(13)
+    buffer = make_buffer(2 * 20, n_envs=2, horizon=3)
+    buffer._max_rejection_rounds = 0  # every window drawn by enumerating the valid ones
+    fill(buffer, 0, 10, {})
+    for batch_size in (1, 2, 37):
+        samples = buffer.sample(batch_size)
+        assert samples.observations.shape == (4, batch_size, 3)
+        check_and_decode(samples, 3, {})
 
 
 def test_sparse_valid_windows_use_exact_enumeration():
@@ -323,6 +362,30 @@ def test_truncate_last_episodes_keeps_terminations():
     seen = sampled_windows(buffer, 10, 64, 2, ends)
     assert seen == expected_windows(8, 16, 2, 2, {**ends, (4, 1): "trunc"})
     assert (3, 0) in seen and (4, 1) not in seen
+
+
+def test_truncate_last_episodes_when_the_write_head_has_just_wrapped():
+    np.random.seed(14)
+    buffer = make_buffer(6, horizon=2)
+    fill(buffer, 0, 6, {})
+    assert buffer.full and buffer.pos == 0  # the newest transition is in the last row
+    buffer.truncate_last_episodes()
+    assert buffer.timeouts[5, 0] == 1 and buffer.dones[5, 0] == 1
+    fill(buffer, 100, 102, {})  # a new episode after a reset: never chained to step 5
+    assert sampled_windows(buffer, 20, 32, 2, {}) == {(2, 0), (3, 0), (4, 0), (100, 0)}  # (5, 0) would cross it
+
+
+def test_planner_statistics_of_the_last_add_are_never_broadcast_across_envs():
+    buffer = make_buffer(2 * 10, n_envs=2, horizon=2)
+    fill(buffer, 0, 3, {})
+    buffer.set_last_planner_stats(np.array([[0.5, 1.5], [2.5, 3.5]]), np.array([0.1, 0.2, 0.3, 0.4]))  # flat: reshaped
+    np.testing.assert_array_equal(buffer.planner_means[2], [[0.5, 1.5], [2.5, 3.5]])
+    np.testing.assert_allclose(buffer.planner_stds[2], [[0.1, 0.2], [0.3, 0.4]])
+    with pytest.raises(ValueError, match=r"planner_mean has shape \(2,\), expected \(2, 2\)"):
+        buffer.set_last_planner_stats(np.array([9.0, 9.0]), np.ones((2, 2)))  # one env's statistics
+    with pytest.raises(ValueError, match=r"planner_std has shape \(2,\), expected \(2, 2\)"):
+        buffer.set_last_planner_stats(np.ones((2, 2)), np.array([9.0, 9.0]))
+    np.testing.assert_array_equal(buffer.planner_means[2], [[0.5, 1.5], [2.5, 3.5]])
 
 
 def test_constructor_errors():

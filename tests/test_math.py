@@ -13,6 +13,7 @@ from sb3_tdmpc.common.env_util import discount_from_episode_length
 from sb3_tdmpc.common.layers import QEnsemble, SimNorm
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
 from sb3_tdmpc.common.prioritized import PrioritizedSequenceReplayBufferSamples
+from sb3_tdmpc.tdmpc2.world_model import percentile
 from tests.conftest import random_windows, small_kwargs
 
 BINS = th.linspace(-10, 10, 101)
@@ -326,6 +327,13 @@ def test_update_of_dict_observations_rolls_out_from_the_first_step_of_each_windo
     model.policy.set_training_mode(True)
     logged = model._update(batch)
     assert logged["consistency_loss"].item() == pytest.approx(consistency.item() / H, rel=1e-4)
+
+
+@pytest.mark.parametrize("size", [1, 2, 7, 100])
+def test_percentile_equals_torch_quantile_at_every_level(size):
+    values = th.randn(size, generator=th.Generator().manual_seed(size)).sort().values
+    for level in (0.0, 0.05, 0.5, 0.95, 1.0):
+        th.testing.assert_close(percentile(values, level), th.quantile(values, level), rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("q_scale, q_output_std, at_threshold", [(4.0, 3.0, False), (1.5, 0.3, False), (3.0, 0.3, True)])

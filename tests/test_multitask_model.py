@@ -51,6 +51,12 @@ def test_task_index_is_required_by_a_multitask_model_and_refused_by_a_single_tas
     single_task = WorldModel(th.nn.Identity(), 5, 3, latent_dim=16, mlp_dim=32, num_q=2)
     with pytest.raises(ValueError, match="single-task"):
         single_task.next(th.zeros(2, 16), th.zeros(2, 3), th.tensor([0, 1]))
+    # the encoder too (its input is the observation, with the embedding in multitask mode)
+    with pytest.raises(ValueError, match="needs the task index"):
+        world_model.encode(th.zeros(2, 5))
+    with pytest.raises(ValueError, match="single-task"):
+        single_task.encode(th.zeros(2, 5), th.tensor([0, 1]))
+    assert world_model.encode(th.zeros(2, 5), th.tensor([0, 1])).shape == single_task.encode(th.zeros(2, 5)).shape == (2, 16)
 
 
 def test_networks_read_the_embedding_of_the_task():

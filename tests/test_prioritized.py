@@ -86,6 +86,37 @@ def test_new_windows_get_the_largest_stored_priority():
     assert buffer.priorities[np.array([window_id(buffer, 7)])][0] == 0  # the newest row starts no window yet
 
 
+def test_updated_priorities_add_epsilon_so_that_a_zero_error_window_is_still_drawn():
+    np.random.seed(3)
+    eps = PrioritizedSequenceReplayBuffer.priority_epsilon
+    buffer = make_buffer(10, horizon=2)
+    fill(buffer, 0, 6, {})  # windows of steps 0..4
+    ids = np.array([window_id(buffer, t) for t in range(5)])
+    buffer.update_priorities(ids, np.array([0.0, 0.25, 0.25, 0.25, 0.25]))
+    np.testing.assert_array_equal(buffer.priorities[ids], [eps, 0.25 + eps, 0.25 + eps, 0.25 + eps, 0.25 + eps])
+    assert buffer.sampling_masses[ids[:1]][0] == eps**0.6 > 0
+    # new windows enter at the largest stored priority, also when it is below 1
+    assert buffer.max_priority() == 0.25 + eps
+    fill(buffer, 6, 7, {})  # completes the window of step 5
+    assert buffer.priorities[np.array([window_id(buffer, 5)])][0] == 0.25 + eps
+    # negative value errors are refused (with finite ones beside them), and nothing is written
+    before = buffer.priorities[ids].copy()
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        buffer.update_priorities(ids[:2], np.array([-0.5, 1.0]))
+    np.testing.assert_array_equal(buffer.priorities[ids], before)
+
+
+def test_a_batch_of_one_window():
+    np.random.seed(4)
+    buffer = make_buffer(10, horizon=3)
+    fill(buffer, 0, 8, {})
+    buffer.update_priorities(np.array([window_id(buffer, 2)]), np.array([100.0]))
+    samples = buffer.sample(1)
+    assert samples.observations.shape == (4, 1, 3) and samples.indices.shape == (1,)
+    assert samples.weights.tolist() == [[1.0]]  # normalised by the largest weight of the batch
+    check_and_decode(SequenceReplayBufferSamples(*samples[:6]), 3, {})
+
+
 def test_sampling_distribution_follows_the_updated_priorities():
     """A chi-square test of the draw frequencies against p^alpha / sum(p^alpha) after a priority update."""
     np.random.seed(0)

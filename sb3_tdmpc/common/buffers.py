@@ -340,8 +340,10 @@ class _SequenceWindowMixin:
         """
         shape = (self.n_envs, self.action_dim)
         row = (self.pos - 1) % self.buffer_size
-        self.planner_means[row] = _checked_array(planner_mean, shape, "planner_mean", reshape=True)
-        self.planner_stds[row] = _checked_array(planner_std, shape, "planner_std", reshape=True)
+        # both checked before either is written: a refused call leaves the row as it was
+        means = _checked_array(planner_mean, shape, "planner_mean", reshape=True)
+        stds = _checked_array(planner_std, shape, "planner_std", reshape=True)
+        self.planner_means[row], self.planner_stds[row] = means, stds
 
     def truncate_last_episodes(self) -> None:
         """
