@@ -1049,6 +1049,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def test_files_by_module(args: argparse.Namespace) -> dict[str, list[str]]:
+    """
+    :return: per module the test files its mutants were last run against: ``--test-files`` for the modules of this
+        run, what the results file says for the others (its ``test_files`` where it names none per module)
+    """
+    earlier: dict[str, list[str]] = {}
+    if not args.fresh and args.output.exists():
+        data = json.loads(args.output.read_text())
+        earlier = {module: data.get("test_files", TEST_FILES) for module in TARGETS}
+        earlier |= data.get("test_files_by_module", {})
+    return {module: args.test_files if module in args.modules else earlier.get(module, args.test_files) for module in TARGETS}
+
+
 def write_results(args: argparse.Namespace, mutants: list[Mutant], coverage_path: Path, header: dict[str, Any]) -> None:
     coverage = coverage_path.resolve()
     data = {
@@ -1056,6 +1069,7 @@ def write_results(args: argparse.Namespace, mutants: list[Mutant], coverage_path
         "settings": {"budget_s": args.budget, "max_test_s": args.max_test_seconds, "workers": args.workers},
         "coverage_file": str(coverage.relative_to(ROOT)) if coverage.is_relative_to(ROOT) else coverage.name,
         "test_files": args.test_files,
+        "test_files_by_module": test_files_by_module(args),
         "summary": summary(mutants),
         "mutants": [
             {**dataclasses.asdict(mutant), "equivalent": equivalence(mutant), "note": note(mutant)} for mutant in mutants

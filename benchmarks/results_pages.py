@@ -579,6 +579,20 @@ def continued_text(kill: Json) -> str:
     return f"{kill['continued_at_step']:,} ({source})"
 
 
+def mutation_test_files_text(result: Json) -> str:
+    """The test files the mutants ran against: one list, or per module where the modules' lists differ."""
+    by_module = result.get("test_files_by_module") or {}
+    lists = {tuple(files) for module, files in by_module.items() if any(m["module"] == module for m in result["mutants"])}
+
+    def listed(files: list[str] | tuple[str, ...]) -> str:
+        return ", ".join(f"``{path}``" for path in files)
+
+    if len(lists) <= 1:
+        return listed(next(iter(lists), result["test_files"])) + "."
+    parts = [f"``{module}``: {listed(files)}" for module, files in by_module.items()]
+    return "per module: " + "; ".join(parts) + "."
+
+
 def fault_soak_page(name: str, result: Json) -> list[str]:
     """benchmarks/fault_soak.py: an uninterrupted run against a chain of killed and continued runs, then each kill."""
     settings, reference, chain = result["settings"], result["reference"], result["chain"]
@@ -664,9 +678,7 @@ def mutation_page(name: str, result: Json) -> list[str]:
         f"Each mutant ran the tests that execute its lines (tests added since its last run first, then those that "
         "killed the most mutants of its module), "
         f"at most {number(settings['budget_s'])} s of them (their unmutated durations; tests over "
-        f"{number(settings['max_test_s'])} s left out), from "
-        + ", ".join(f"``{path}``" for path in result["test_files"])
-        + ".",
+        f"{number(settings['max_test_s'])} s left out), from " + mutation_test_files_text(result),
         "",
         *list_table(
             [

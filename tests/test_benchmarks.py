@@ -458,6 +458,20 @@ def test_mutation_coverage_merge_test_order_and_exit_codes():
     ]  # fmt: skip
 
 
+def test_mutation_page_names_the_test_files_of_each_module():
+    pages = load_benchmark("results_pages")
+    mutants = [{"module": "a"}, {"module": "b"}]
+    same = {
+        "test_files": ["t1.py"],
+        "test_files_by_module": {"a": ["t1.py"], "b": ["t1.py"], "c": ["t2.py"]},
+        "mutants": mutants,
+    }
+    assert pages.mutation_test_files_text(same) == "``t1.py``."  # module c has no mutant in the file
+    differ = {**same, "test_files_by_module": {"a": ["t1.py"], "b": ["t2.py", "t3.py"]}}
+    assert pages.mutation_test_files_text(differ) == "per module: ``a``: ``t1.py``; ``b``: ``t2.py``, ``t3.py``."
+    assert pages.mutation_test_files_text({"test_files": ["t1.py"], "mutants": mutants}) == "``t1.py``."  # older files
+
+
 def test_mutation_coverage_follows_the_unchanged_lines_of_a_changed_source():
     mutation = load_benchmark("mutation")
     old, new = "a\nb\nc\nd\n", "a\nnew\nb\nC\nd\n"  # a line added after line 1, line 3 changed
@@ -497,6 +511,7 @@ def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_surv
     assert "(0 to run)" in result.stdout  # line 14's mutant was killed: nothing to rerun
     again = json.loads(output.read_text())
     assert [(m["line"], m["status"]) for m in again["mutants"]] == [(m["line"], m["status"]) for m in data["mutants"]]
+    assert again["test_files_by_module"]["sb3_tdmpc.common.distributional"] == tests
     # a coverage file naming a test that no longer exists: the mutant's run says nothing of it, an error (not a kill)
     stale = tmp_path / "stale_coverage.json"
     covered = {str(ROOT / "sb3_tdmpc" / "common" / "distributional.py"): [14]}
