@@ -140,6 +140,7 @@ _PRIOR_ROLLOUT_STEP = "if t < horizon - 1:"
 _ACCEPTANCE = "acceptance = self.n_valid_windows / n_candidates"
 _REJECTION_FIRST = "if batch_size / acceptance < n_candidates:"
 _ROUND_SIZE = "n_draw = math.ceil(1.2 * n_missing / acceptance) + 8"
+_CANDIDATE_VALID = "valid = self.segment_lengths[(start_rows + horizon - 1) % length, env_indices] >= horizon"
 _SAME_DRAW = "a cost of the draw only: rejection and enumeration both draw uniformly among the valid windows"
 _TREE_CAPACITY = "self.capacity = 1 << max(0, (capacity - 1).bit_length())"
 _MORE_LEAVES = "a larger power of two: the extra leaves stay 0, so no sum, maximum or prefix search changes"
@@ -207,6 +208,15 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
     ("sb3_tdmpc.common.buffers", _ROUND_SIZE, "1.2 * n_missing / acceptance", "1.2 * n_missing * acceptance"): _SAME_DRAW,
     ("sb3_tdmpc.common.buffers", "if n_missing == 0:", "n_missing == 0", "n_missing != 0"): _SAME_DRAW,
     ("sb3_tdmpc.common.buffers", "if n_missing == 0:", "0", "1"): _SAME_DRAW,
+    (
+        "sb3_tdmpc.common.buffers",
+        _CANDIDATE_VALID,
+        "self.segment_lengths[(start_rows + horizon - 1) % length, env_indices] >= horizon",
+        "self.segment_lengths[(start_rows + horizon - 1) % length, env_indices] > horizon",
+    ): (
+        "segment lengths are capped at the horizon: no candidate passes, and the enumeration draws the whole batch, "
+        "uniformly as well"
+    ),
     ("sb3_tdmpc.common.buffers", "if n_missing > 0:", "n_missing > 0", "n_missing >= 0"): (
         "with nothing missing the enumeration draws 0 windows: the same batch"
     ),
