@@ -140,6 +140,9 @@ _PRIOR_ROLLOUT_STEP = "if t < horizon - 1:"
 _ACCEPTANCE = "acceptance = self.n_valid_windows / n_candidates"
 _REJECTION_FIRST = "if batch_size / acceptance < n_candidates:"
 _ROUND_SIZE = "n_draw = math.ceil(1.2 * n_missing / acceptance) + 8"
+_Q_PAIR = "if action.requires_grad and not z.requires_grad and th.is_grad_enabled():"
+_Q_PAIR_TEST = "action.requires_grad and not z.requires_grad and th.is_grad_enabled()"
+_SAME_Q = "both forms compute cat([z, a]) @ W with the same gradients: the cost of the backward pass only"
 _CANDIDATE_VALID = "valid = self.segment_lengths[(start_rows + horizon - 1) % length, env_indices] >= horizon"
 _SAME_DRAW = "a cost of the draw only: rejection and enumeration both draw uniformly among the valid windows"
 _TREE_CAPACITY = "self.capacity = 1 << max(0, (capacity - 1).bit_length())"
@@ -220,6 +223,32 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
     ("sb3_tdmpc.common.buffers", "if n_missing > 0:", "n_missing > 0", "n_missing >= 0"): (
         "with nothing missing the enumeration draws 0 windows: the same batch"
     ),
+    # TD-MPC2's Q: the pair (z, a) stands for cat([z, a]) with the same values and gradients, its z product kept out of
+    # the backward pass when z needs no gradient; which form runs is a cost only.
+    (
+        "sb3_tdmpc.tdmpc2.world_model",
+        _Q_PAIR,
+        _Q_PAIR,
+        "if not (action.requires_grad and (not z.requires_grad) and th.is_grad_enabled()):",
+    ): _SAME_Q,
+    ("sb3_tdmpc.tdmpc2.world_model", _Q_PAIR, _Q_PAIR_TEST, _Q_PAIR_TEST.replace(" and ", " or ")): _SAME_Q,
+    ("sb3_tdmpc.tdmpc2.world_model", _Q_PAIR, "not z.requires_grad", "z.requires_grad"): _SAME_Q,
+    ("sb3_tdmpc.tdmpc.world_model", "if std <= 0:", "std <= 0", "std < 0"): (
+        "std 0 adds zero noise; the clamp into (-1 + 1e-6, 1 - 1e-6) changes only a tanh within 1e-6 of +-1"
+    ),
+    (
+        "sb3_tdmpc.tdmpc.world_model",
+        "action = mean + noise.clamp(-self.policy_noise_clip, self.policy_noise_clip)",
+        "mean + noise.clamp(-self.policy_noise_clip, self.policy_noise_clip)",
+        "mean - noise.clamp(-self.policy_noise_clip, self.policy_noise_clip)",
+    ): "the noise is a clipped standard normal draw, whose negation has the same distribution",
+    (
+        "sb3_tdmpc.common.distributional",
+        "return symexp(F.softmax(logits, dim=-1) @ bins.unsqueeze(-1))",
+        "-1",
+        "1",
+        61,
+    ): "the bins are 1-D: unsqueeze(1) is unsqueeze(-1)",
     # The segment trees: leaves past the capacity asked for stay 0, nodes past 2 * capacity are never read.
     ("sb3_tdmpc.common.prioritized", _TREE_CAPACITY, "capacity - 1", "capacity + 1"): _MORE_LEAVES,
     ("sb3_tdmpc.common.prioritized", _TREE_CAPACITY, "0", "1"): _MORE_LEAVES,
@@ -260,6 +289,11 @@ _COMPILED_BRANCH = (
     "tests/test_graphs.py::test_compiled_whole_graphs_equal_eager_and_load_across runs it against eager"
 )
 NOTES: dict[tuple[str, str], str] = {
+    ("sb3_tdmpc.tdmpc2.world_model", "if isinstance(tau, th.Tensor):"): (
+        "eagerly the per-tensor lerp_ and the foreach lerp do the same update with a number or a 0-dim tensor; the "
+        "tensor form is that of the compiled update, whose test (tests/test_graphs.py::"
+        "test_compiled_whole_graphs_equal_eager_and_load_across) is longer than the default limit"
+    ),
     (
         "sb3_tdmpc.common.planner",
         "if th.compiler.is_compiling():  # dynamo has no out= into a strided view; the compiler fuses the copy anyway",

@@ -13,7 +13,7 @@ from sb3_tdmpc.common.env_util import discount_from_episode_length
 from sb3_tdmpc.common.layers import QEnsemble, SimNorm
 from sb3_tdmpc.common.planner import MPPIConfig, estimate_value, plan
 from sb3_tdmpc.common.prioritized import PrioritizedSequenceReplayBufferSamples
-from sb3_tdmpc.tdmpc2.world_model import percentile
+from sb3_tdmpc.tdmpc2.world_model import WorldModel, percentile
 from tests.conftest import random_windows, small_kwargs
 
 BINS = th.linspace(-10, 10, 101)
@@ -130,6 +130,33 @@ def test_policy_prior_statistics(model):
     log_prob = th.distributions.Normal(mean, sample.log_std.exp()).log_prob(pre_tanh).sum(-1, keepdim=True)
     th.testing.assert_close(sample.scaled_entropy, -log_prob * 1, rtol=1e-4, atol=1e-4)
     th.testing.assert_close(sample.action, th.tanh(pre_tanh))
+
+
+def test_policy_prior_log_probabilities_of_sequences_of_several_action_entries():
+    """Gaussian and tanh-squashed log-probs against torch.distributions, for (H, B, latent) inputs and 3 actions."""
+    th.manual_seed(0)
+    world_model = WorldModel(th.nn.Identity(), 5, 3, latent_dim=16, mlp_dim=32, num_q=2)
+    for parameter in world_model.parameters():
+        parameter.data.normal_(0, 0.3)
+    last = [module for module in world_model.policy_prior.modules() if isinstance(module, th.nn.Linear)][-1]
+    last.bias.data[0] = 40.0  # the first action entry saturates: tanh is exactly 1, 1 - a^2 is 0
+    z = world_model.encode(th.randn(4, 6, 5))
+    sample = world_model.pi(z, generator=th.Generator().manual_seed(3))
+    mean, _raw_log_std = world_model.policy_prior(z).chunk(2, -1)
+    eps = th.randn(mean.shape, generator=th.Generator().manual_seed(3))
+    th.testing.assert_close(sample.action, th.tanh(mean + eps * sample.log_std.exp()))
+    th.testing.assert_close(sample.mean, th.tanh(mean))
+    # the reference in float64 (a mean of 40 leaves float32 little precision for pre_tanh - mean)
+    mean, std, eps = mean.double(), sample.log_std.double().exp(), eps.double()
+    pre_tanh = mean + eps * std
+    gaussian = th.distributions.Normal(mean, std).log_prob(pre_tanh).sum(-1, keepdim=True)
+    action = sample.action.double()  # exactly 1 where saturated, as th.tanh(pre_tanh) in float64 is not
+    squashed = gaussian - th.log(th.relu(1 - action**2) + 1e-6).sum(-1, keepdim=True)
+    assert sample.scaled_entropy.shape == sample.entropy.shape == (4, 6, 1)
+    assert th.all(sample.action[..., 0] == 1.0)
+    th.testing.assert_close(sample.scaled_entropy.double(), -gaussian * 3, rtol=1e-5, atol=1e-4)
+    th.testing.assert_close(sample.entropy.double(), -squashed, rtol=1e-5, atol=1e-4)
+    assert th.isfinite(sample.entropy).all()
 
 
 def test_estimate_value_matches_loop(model):
