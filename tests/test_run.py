@@ -111,6 +111,31 @@ def test_policy_constraint_and_schedule_and_noise():
     assert other_group["lr"] < 1e-3
 
 
+def test_every_update_runs_in_training_mode_at_the_scheduled_rate_and_train_logs_it():
+    schedule = get_linear_fn(1e-3, 1e-4, 1.0)
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", learning_rate=schedule, **small_kwargs(learning_starts=20))
+    modes = []
+    update = model._update
+
+    def recording_update(batch):
+        modes.append(model.policy.training)
+        return update(batch)
+
+    model._update = recording_update
+    model.learn(30)
+    assert len(modes) == model._n_updates == 20 + 9 and all(modes)  # burst, then one update per step after step 21
+    assert not model.policy.training  # the policy acts in eval mode again after each train() call
+    # the rate of the last train() call: the schedule at the progress it was called at (no step since)
+    encoder_group, other_group = model.policy.optimizer.param_groups
+    rate = schedule(model._current_progress_remaining)
+    assert rate < 1e-3 and other_group["lr"] == pytest.approx(rate) and encoder_group["lr"] == pytest.approx(0.3 * rate)
+    assert model.policy.pi_optimizer.param_groups[0]["lr"] == pytest.approx(rate)
+    logged = model.logger.name_to_value  # no episode ended: the last call's records are still there
+    assert logged["train/n_updates"] == 29 and logged["train/update_time_ms"] > 0
+    assert "train/q_scale" in logged and "train/consistency_loss" in logged
+    assert logged["train/plan_time_ms"] > 0 and model._plan_times_ms == []  # the plans since the last call, then cleared
+
+
 def test_planner_statistics_stored_with_transitions():
     model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=20))
     model.learn(40)
