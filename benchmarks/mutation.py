@@ -249,6 +249,10 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
         "1",
         61,
     ): "the bins are 1-D: unsqueeze(1) is unsqueeze(-1)",
+    ("sb3_tdmpc.common.base", "optimizer.zero_grad(set_to_none=True)", "True", "False"): (
+        "every parameter of each optimizer is reached by its loss at every update: zeroed gradients accumulate the same "
+        "values as new ones, and no parameter is left with a zero gradient for Adam to step on"
+    ),
     # The segment trees: leaves past the capacity asked for stay 0, nodes past 2 * capacity are never read.
     ("sb3_tdmpc.common.prioritized", _TREE_CAPACITY, "capacity - 1", "capacity + 1"): _MORE_LEAVES,
     ("sb3_tdmpc.common.prioritized", _TREE_CAPACITY, "0", "1"): _MORE_LEAVES,
@@ -289,6 +293,9 @@ _COMPILED_BRANCH = (
     "tests/test_graphs.py::test_compiled_whole_graphs_equal_eager_and_load_across runs it against eager"
 )
 NOTES: dict[tuple[str, str], str] = {
+    ("sb3_tdmpc.common.base", "elapsed_ms = 1000 * (time.perf_counter() - start)"): (
+        "a logged wall-clock time: tests bound it by the call's own duration, which 1001 instead of 1000 stays within"
+    ),
     ("sb3_tdmpc.tdmpc2.world_model", "if isinstance(tau, th.Tensor):"): (
         "eagerly the per-tensor lerp_ and the foreach lerp do the same update with a number or a 0-dim tensor; the "
         "tensor form is that of the compiled update, whose test (tests/test_graphs.py::"

@@ -208,8 +208,10 @@ def test_graph_path_skips_non_finite_updates_and_raises_after_them(algo):
     q_scale = model.policy.world_model.q_scale.clone() if algo is TDMPC2 else None
     buffer = model.replay_buffer
     masses = buffer.sampling_masses.nodes.copy() if algo is TDMPC else None  # TD-MPC's buffer is prioritized
-    with pytest.raises(FloatingPointError, match="in 3 of the 3 updates"):
+    with pytest.raises(FloatingPointError, match="in 3 of the 3 updates") as error:
         model.train(gradient_steps=3, batch_size=model.batch_size)
+    # the message names the non-finite means (the reward loss), not the finite ones (the consistency loss)
+    assert "reward_loss=nan" in str(error.value) and "consistency_loss" not in str(error.value)
     assert all(th.equal(p, before[name]) for name, p in model.policy.named_parameters())
     if q_scale is not None:
         assert th.equal(model.policy.world_model.q_scale, q_scale)

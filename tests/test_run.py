@@ -1,6 +1,7 @@
 """End-to-end runs of TDMPC2 on real environments, as in SB3's tests/test_run.py."""
 
 import os
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -134,6 +135,17 @@ def test_every_update_runs_in_training_mode_at_the_scheduled_rate_and_train_logs
     assert logged["train/n_updates"] == 29 and logged["train/update_time_ms"] > 0
     assert "train/q_scale" in logged and "train/consistency_loss" in logged
     assert logged["train/plan_time_ms"] > 0 and model._plan_times_ms == []  # the plans since the last call, then cleared
+
+
+def test_a_train_call_of_one_update_logs_it_with_its_time():
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=20))
+    model.learn(21)  # the seed phase and its burst of 20 updates
+    start = time.perf_counter()
+    model.train(gradient_steps=1, batch_size=8)
+    wall_ms = 1000 * (time.perf_counter() - start)
+    logged = model.logger.name_to_value
+    assert model._n_updates == logged["train/n_updates"] == 21
+    assert 0 < logged["train/update_time_ms"] <= wall_ms
 
 
 def test_planner_statistics_stored_with_transitions():
