@@ -249,6 +249,10 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
         "1",
         61,
     ): "the bins are 1-D: unsqueeze(1) is unsqueeze(-1)",
+    ("sb3_tdmpc.tdmpc2.world_model", "action_dims = mask.sum(-1, keepdim=True)", "-1", "1"): (
+        "where the log-probabilities are read (the policy update, acting) the task index is (B,), the masks (B, A): "
+        "dimension 1 is the last; the planner's (n_envs, 1) tasks read only the action"
+    ),
     ("sb3_tdmpc.common.base", "optimizer.zero_grad(set_to_none=True)", "True", "False"): (
         "every parameter of each optimizer is reached by its loss at every update: zeroed gradients accumulate the same "
         "values as new ones, and no parameter is left with a zero gradient for Adam to step on"
