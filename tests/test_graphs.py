@@ -125,8 +125,27 @@ def test_graph_path_equals_eager(algo):
     graph = on_graph_path(algo("MlpPolicy", "Pendulum-v1", **kwargs)).learn(70)
     assert graph._n_updates == eager._n_updates > 50
     assert max_parameter_difference(eager, graph) < 1e-4
+    eager_buffers, graph_buffers = dict(eager.policy.named_buffers()), dict(graph.policy.named_buffers())
+    assert eager_buffers.keys() == graph_buffers.keys()
+    for name, buffer in eager_buffers.items():
+        th.testing.assert_close(graph_buffers[name], buffer, rtol=1e-4, atol=1e-5, msg=name)
     obs = np.array([0.3, -0.2, 0.5], dtype=np.float32)
     np.testing.assert_allclose(graph.predict(obs, deterministic=True)[0], eager.predict(obs, deterministic=True)[0], atol=1e-4)
+
+
+def test_graph_q_scale_update_moves_as_eager_and_holds_on_a_skipped_step():
+    # The graph update passes the skip flag as a tensor: 0 moves the scale as the eager update does, 1 holds it.
+    world_model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs()).policy.world_model
+    q = th.linspace(0.0, 10.0, 64).view(2, 32, 1)  # a 5-95 percentile range of about 9
+    target = float(th.quantile(q.flatten(), 0.95) - th.quantile(q.flatten(), 0.05))
+    moved = 1.5 + 0.25 * (target - 1.5)
+    for skip, expected in ((None, moved), (th.zeros(()), moved), (th.ones(()), 1.5)):
+        world_model.q_scale.fill_(1.5)
+        world_model.update_q_scale(q, 0.25, skip)
+        assert world_model.q_scale.item() == pytest.approx(expected, rel=1e-6), skip
+    world_model.q_scale.fill_(1.5)
+    world_model.update_q_scale(q / 100.0, 0.25, th.zeros(()))  # a range below 1 counts as 1
+    assert world_model.q_scale.item() == pytest.approx(1.5 + 0.25 * (1.0 - 1.5), rel=1e-6)
 
 
 @pytest.mark.parametrize(
