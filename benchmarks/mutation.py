@@ -47,6 +47,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "mutation.json"
+# The coverage of the default results file: a working file, kept out of the results folder.
+DEFAULT_COVERAGE = ROOT / "logs" / "mutation" / "coverage.json"
 
 # module -> the functions mutated (qualified names; None: every function of the module)
 TARGETS: dict[str, list[str] | None] = {
@@ -252,6 +254,9 @@ EQUIVALENT: dict[tuple[str, str, str, str] | tuple[str, str, str, str, int], str
     ("sb3_tdmpc.tdmpc2.world_model", "action_dims = mask.sum(-1, keepdim=True)", "-1", "1"): (
         "where the log-probabilities are read (the policy update, acting) the task index is (B,), the masks (B, A): "
         "dimension 1 is the last; the planner's (n_envs, 1) tasks read only the action"
+    ),
+    ("sb3_tdmpc.tdmpc2.world_model", "for target, parameter in zip(targets, online, strict=True):", "True", "False"): (
+        "the target heads are a copy of the online heads: the two lists always have the same length"
     ),
     ("sb3_tdmpc.common.base", "optimizer.zero_grad(set_to_none=True)", "True", "False"): (
         "every parameter of each optimizer is reached by its loss at every update: zeroed gradients accumulate the same "
@@ -837,17 +842,23 @@ def outcome(code: int) -> str:
     return "error" if code in HARNESS_ERRORS else "killed"
 
 
+def selected_by(nodeid: str, tests: list[str]) -> bool:
+    """:return: whether the test ``nodeid`` is one of ``tests`` (files, test ids, ids of parametrized tests)"""
+    return any(nodeid == test or nodeid.startswith((f"{test}::", f"{test}[")) for test in tests)
+
+
 def merged_coverage(coverage: dict[str, Any], added: dict[str, Any], added_tests: list[str]) -> dict[str, Any]:
     """
     :param added_tests: the ids and files whose tests ``added`` holds, traced again
     :return: ``coverage`` without its records of those tests (ids of parametrizations that no longer exist included),
         with ``added``'s
     """
+    return {**{nodeid: record for nodeid, record in coverage.items() if not selected_by(nodeid, added_tests)}, **added}
 
-    def replaced(nodeid: str) -> bool:
-        return any(nodeid == test or nodeid.startswith((f"{test}::", f"{test}[")) for test in added_tests)
 
-    return {**{nodeid: record for nodeid, record in coverage.items() if not replaced(nodeid)}, **added}
+def untraced_tests(coverage: dict[str, Any], tests: list[str]) -> list[str]:
+    """:return: the files and ids of ``tests`` of which the coverage holds no record"""
+    return [test for test in tests if not any(selected_by(nodeid, [test]) for nodeid in coverage)]
 
 
 def run_mutants(
@@ -975,7 +986,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--timeout-extra", type=float, default=90.0, help="... plus these seconds (import and collection)")
     parser.add_argument("--test-files", nargs="+", default=TEST_FILES, help="the test files whose tests may kill mutants")
-    parser.add_argument("--coverage", type=Path, default=None, help="reuse this coverage file (written by an earlier run)")
+    parser.add_argument(
+        "--coverage",
+        type=Path,
+        default=None,
+        help="the coverage file, traced on --test-files if it does not exist (default: logs/mutation/coverage.json for "
+        "the default --output, else <output>_coverage.json beside it; traced again where it holds none of a test file)",
+    )
     parser.add_argument(
         "--output", type=Path, default=RESULTS, help="results file (JSON); a run continues its pending mutants"
     )
@@ -1062,15 +1079,28 @@ def main(argv: list[str] | None = None) -> int:
             mutants.append(done if done is not None and done.status not in rerun else mutant)
     to_run = [mutant for mutant in mutants if mutant.status == "pending"]
     print(f"{len(mutants)} mutants in {len(args.modules)} modules ({len(to_run)} to run)")
+    # the modules of this run that keep results of earlier runs (mutants not run again, lines left out)
+    args.kept_modules = {mutant.module for mutant in [*mutants, *left_out] if mutant.status != "pending"}
     kept = [mutant for mutant in previous.values() if mutant.module not in args.modules]  # other modules' results stay
     kept += left_out
     mutants = sorted(mutants + kept, key=lambda mutant: (list(TARGETS).index(mutant.module), mutant.index))
 
-    coverage_path = args.coverage or args.output.with_name(args.output.stem + "_coverage.json")
+    coverage_path = args.coverage or (
+        DEFAULT_COVERAGE if args.output.resolve() == RESULTS else args.output.with_name(args.output.stem + "_coverage.json")
+    )
+    coverage_path.parent.mkdir(parents=True, exist_ok=True)
     files = {str(module_path(module)) for module in TARGETS}
     first: frozenset[str] = frozenset()
     with tempfile.TemporaryDirectory() as scratch:
-        if not coverage_path.exists():
+        untraced = untraced_tests(json.loads(coverage_path.read_text()), args.test_files) if coverage_path.exists() else []
+        if untraced and args.coverage is not None:
+            raise SystemExit(
+                f"mutation: {coverage_path} holds no test of {' '.join(untraced)}: give the --coverage file traced on "
+                "these --test-files, or none (they are traced)"
+            )
+        if untraced:
+            print(f"{coverage_path.name} was traced on other tests (none of {' '.join(untraced)}): traced again")
+        if not coverage_path.exists() or untraced:
             print(f"coverage of the unmutated tests ({len(args.test_files)} files)...", flush=True)
             start = time.perf_counter()
             run_coverage(args.test_files, files, coverage_path, Path(scratch) / "coverage.log")
@@ -1085,7 +1115,12 @@ def main(argv: list[str] | None = None) -> int:
             first = frozenset(added_records)  # the tests written for the mutants run first against them
             merged = merged_coverage(json.loads(coverage_path.read_text()), added_records, args.add_tests)
             coverage_path.write_text(json.dumps(merged))
-    coverage = json.loads(coverage_path.read_text())
+    # only the tests asked for may kill a mutant, whatever else the coverage file holds
+    coverage = {
+        nodeid: record
+        for nodeid, record in json.loads(coverage_path.read_text()).items()
+        if selected_by(nodeid, [*args.test_files, *(args.add_tests or [])])
+    }
 
     command = shlex.join(["python", "benchmarks/mutation.py", *sys.argv[1:]])
     earlier = [line for line in earlier_commands(args.output, args.fresh) if line != command]
@@ -1106,15 +1141,25 @@ def main(argv: list[str] | None = None) -> int:
 
 def test_files_by_module(args: argparse.Namespace) -> dict[str, list[str]]:
     """
-    :return: per module the test files its mutants were last run against: ``--test-files`` for the modules of this
-        run, what the results file says for the others (its ``test_files`` where it names none per module)
+    :return: per module the test files its mutants were run against: ``--test-files`` for the modules of this run
+        (added to the earlier ones of a module that keeps results of earlier runs), what the results file says for the
+        others (its ``test_files`` where it names none per module)
     """
     earlier: dict[str, list[str]] = {}
     if not args.fresh and args.output.exists():
         data = json.loads(args.output.read_text())
         earlier = {module: data.get("test_files", TEST_FILES) for module in TARGETS}
         earlier |= data.get("test_files_by_module", {})
-    return {module: args.test_files if module in args.modules else earlier.get(module, args.test_files) for module in TARGETS}
+    kept = getattr(args, "kept_modules", set())
+
+    def files(module: str) -> list[str]:
+        if module not in args.modules:
+            return earlier.get(module, args.test_files)
+        if module in kept:
+            return list(dict.fromkeys([*earlier.get(module, []), *args.test_files]))
+        return args.test_files
+
+    return {module: files(module) for module in TARGETS}
 
 
 def write_results(args: argparse.Namespace, mutants: list[Mutant], coverage_path: Path, header: dict[str, Any]) -> None:

@@ -441,6 +441,12 @@ def test_mutation_coverage_merge_test_order_and_exit_codes():
     old = {f"tests/test_a.py::{name}": {"seconds": 1.0} for name in ("test_x[1-2]", "test_x[3-4]", "test_y", "test_xy")}
     old["tests/test_b.py::test_z"] = {"seconds": 2.0}
     added = {"tests/test_a.py::test_x[1-2-True]": {"seconds": 3.0}}
+    # the files and ids (parametrized ones included) of which a coverage holds no record
+    traced = ["tests/test_a.py", "tests/test_a.py::test_x", "tests/test_b.py::test_z"]
+    assert mutation.untraced_tests(old, [*traced, "tests/test_c.py", "tests/test_b.py::test_w"]) == [
+        "tests/test_c.py",
+        "tests/test_b.py::test_w",
+    ]
     # an id drops its parametrizations that no longer exist, and nothing else
     merged = mutation.merged_coverage(old, added, ["tests/test_a.py::test_x"])
     assert sorted(merged) == sorted(["tests/test_a.py::test_x[1-2-True]", *list(old)[2:]])
@@ -518,7 +524,12 @@ def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_surv
     stale.write_text(json.dumps({"tests/test_math.py::test_gone": {"seconds": 0.1, "passed": True, "lines": covered}}))
     command = [sys.executable, "benchmarks/mutation.py", "--modules", "sb3_tdmpc.common.distributional", "--only-lines"]
     command += ["14", "--coverage", str(stale), "--output", str(tmp_path / "stale.json"), "--max-mutants", "1"]
-    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False)
+    result = subprocess.run(
+        [*command, "--test-files", "tests/test_math.py"], cwd=ROOT, capture_output=True, text=True, timeout=900
+    )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     (mutant,) = json.loads((tmp_path / "stale.json").read_text())["mutants"]
     assert mutant["status"] == "error" and mutant["killed_by"] is None
+    # a --coverage file traced on other test files is refused (its mutants would count as not covered)
+    result = subprocess.run([*command, "--test-files", "tests/test_planner.py"], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 1 and "holds no test of tests/test_planner.py" in result.stderr, result.stderr[-3000:]
