@@ -199,6 +199,16 @@ def test_random_shift_moves_whole_images_by_at_most_pad():
     assert len(set(zip(rows.tolist(), cols.tolist(), strict=True))) > 5  # different offsets per image
 
 
+def test_random_shift_crops_the_replicate_padded_images_at_its_offsets():
+    images = th.rand(16, 3, 6, 5)
+    shifted = random_shift(images, pad=2, generator=th.Generator().manual_seed(3))
+    offsets = th.randint(0, 5, (16, 2), generator=th.Generator().manual_seed(3))  # its draw: (row, column) per image
+    padded = th.nn.functional.pad(images, (2, 2, 2, 2), mode="replicate")
+    for image, (row, col) in enumerate(offsets.tolist()):
+        assert th.equal(shifted[image], padded[image, :, row : row + 6, col : col + 5])
+    assert shifted.is_contiguous()
+
+
 def test_seed_phase_burst_reports_progress(capsys):
     model = TDMPC2("MlpPolicy", "Pendulum-v1", verbose=1, **small_kwargs(learning_starts=50))
     model.learn(55)

@@ -84,11 +84,9 @@ def random_shift(images: th.Tensor, pad: int, generator: th.Generator | None = N
     n, _, height, width = images.shape
     padded = th.nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")
     offsets = th.randint(0, 2 * pad + 1, (n, 2), device=images.device, generator=generator)
-    rows = (th.arange(height, device=images.device) + offsets[:, :1])[:, None, :, None]  # (N, 1, H, 1)
-    cols = (th.arange(width, device=images.device) + offsets[:, 1:])[:, None, None, :]  # (N, 1, 1, W)
-    batch = th.arange(n, device=images.device)[:, None, None, None]
-    channels = th.arange(images.shape[1], device=images.device)[None, :, None, None]
-    return padded[batch, channels, rows, cols]
+    # every crop as a view (N, C, 2 pad + 1, 2 pad + 1, H, W), then one crop per image: whole rows copied at a time
+    crops = padded.unfold(2, height, 1).unfold(3, width, 1)
+    return crops[th.arange(n, device=images.device), :, offsets[:, 0], offsets[:, 1]]
 
 
 class PixelEncoder(nn.Module):
