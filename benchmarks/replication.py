@@ -135,7 +135,11 @@ def compare_argv(args: argparse.Namespace, task: str) -> list[str]:
     """
     protocol = task_protocol(args.algo, task)
     repeat = protocol["action_repeat"]
-    agent_steps = args.steps // repeat if args.algo == "tdmpc" else args.steps
+    agent_steps = args.steps
+    if args.algo == "tdmpc":
+        # The official loop evaluates after the updates of the training episode that begins at the evaluation step (as
+        # EvalAfterUpdatesCallback does): the evaluation at the budget needs that episode, one more than the budget.
+        agent_steps = args.steps // repeat + DMC_SIMULATOR_STEPS // repeat
     argv = ["--algos", args.algo, *args.baselines, "--env", dmc_id(task), "--seeds", str(args.seeds)]
     argv += ["--first-seed", str(args.first_seed), "-n", str(agent_steps), "-f", args.log_folder]
     argv += compare.ray_argv(args) or ["--jobs", str(args.jobs)]

@@ -436,6 +436,18 @@ def test_replication_passes_the_ray_flags_to_compare_instead_of_jobs():
     assert "--ray-address" not in local and local[local.index("--jobs") + 1] == "3"
 
 
+def test_tdmpc_replication_trains_the_episode_after_its_last_evaluation():
+    # the official loop evaluates at 40k env steps after the updates of the episode that begins there: 10,000 agent
+    # steps at action repeat 4, and one episode of 250 more
+    replication = load_benchmark("replication")
+    argv = replication.compare_argv(replication.parse_args(["--algo", "tdmpc", "--tasks", "cup-catch"]), "cup-catch")
+    assert argv[argv.index("-n") + 1] == "10250" and argv[argv.index("--eval-freq") + 1] == "5000"
+    argv = replication.compare_argv(replication.parse_args(["--algo", "tdmpc", "--steps", "20000"]), "cup-catch")
+    assert argv[argv.index("-n") + 1] == "5250"  # past the seed phase's 5000 steps: its burst of updates comes first
+    argv = replication.compare_argv(replication.parse_args(["--algo", "tdmpc2", "--tasks", "cup-catch"]), "cup-catch")
+    assert argv[argv.index("-n") + 1] == "100000"  # TD-MPC2 updates every step and evaluates at its step
+
+
 def test_mutation_coverage_merge_test_order_and_exit_codes():
     mutation = load_benchmark("mutation")
     old = {f"tests/test_a.py::{name}": {"seconds": 1.0} for name in ("test_x[1-2]", "test_x[3-4]", "test_y", "test_xy")}
