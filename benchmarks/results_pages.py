@@ -13,6 +13,7 @@ replication results (``replication_<algo>.json``, written by ``benchmarks/replic
 import argparse
 import json
 import math
+import re
 import shlex
 import sys
 from collections.abc import Callable
@@ -652,6 +653,13 @@ def fault_soak_page(name: str, result: Json) -> list[str]:
     ]
 
 
+def plain_text(text: str) -> str:
+    """:return: ``text`` as reStructuredText that shows it as written: backslashes, asterisks, backquotes, bars and the
+    underscore that ends a word escaped (``lerp_`` would be a link)"""
+    escaped = re.sub(r"([\\*`|])", r"\\\1", text)
+    return re.sub(r"(?<=\w)_(?=\W|$)", r"\\_", escaped)
+
+
 def mutation_page(name: str, result: Json) -> list[str]:
     """benchmarks/mutation.py: the mutation score per module, then every mutant no test killed."""
     rows = []
@@ -666,8 +674,8 @@ def mutation_page(name: str, result: Json) -> list[str]:
             f"``{mutant['function']}``",
             f"``{mutant['original']}`` → ``{mutant['mutated']}``",
             mutant["status"],
-            mutant["equivalent"] or "",
-            mutant.get("note") or "",
+            plain_text(mutant["equivalent"] or ""),
+            plain_text(mutant.get("note") or ""),
         ]
         for mutant in result["mutants"]
         if mutant["status"] in ("survived", "not covered")

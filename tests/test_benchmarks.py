@@ -476,6 +476,16 @@ def test_mutation_coverage_merge_test_order_and_exit_codes():
     ]  # fmt: skip
 
 
+def test_mutation_notes_show_as_written_in_the_results_page():
+    pages = load_benchmark("results_pages")
+    text = r"the per-tensor lerp_ and *args of a|b, `x` in C:\dir, snake_case kept"
+    assert pages.plain_text(text) == r"the per-tensor lerp\_ and \*args of a\|b, \`x\` in C:\\dir, snake_case kept"
+    from docutils.core import publish_string
+
+    html = publish_string(pages.plain_text(text), writer="html", settings_overrides={"report_level": 2}).decode()
+    assert "lerp_ and *args of a|b, `x` in C:\\dir, snake_case kept" in html
+
+
 def test_mutation_page_names_the_test_files_of_each_module():
     pages = load_benchmark("results_pages")
     mutants = [{"module": "a"}, {"module": "b"}]
