@@ -12,9 +12,10 @@ stratified bootstrap confidence interval (seeds resampled within each task), as 
     python benchmarks/replication.py --algo tdmpc2 --seeds 3 --steps 100000 --jobs 3
 
 ``--steps`` counts what the published curves count: simulator steps for TD-MPC (agent steps x action repeat), agent
-steps at action repeat 2 for TD-MPC2. ``--plot-only`` reports the latest ``--seeds`` runs of each task already in the
-log folder. Writes ``benchmarks/results/replication_<algo>.json`` (``--output``) with the machine, the versions and the
-commands, and the seed of each run.
+steps at action repeat 2 for TD-MPC2. TD-MPC trains one episode past it: the official loop evaluates after the updates
+of the training episode that begins at the evaluation step. ``--plot-only`` reports the latest ``--seeds`` runs of
+each task already in the log folder. Writes ``benchmarks/results/replication_<algo>.json`` (``--output``) with the
+machine, the versions and the commands, and the seed of each run.
 
 ``--merge FILE`` keeps the runs of an earlier report (a results file this script wrote) whose run folders are not in
 the log folder: their evaluations, stored in the file, join the runs found on disk (a recorded run of the same folder
