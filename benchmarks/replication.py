@@ -29,6 +29,7 @@ different machines or days are reported together that way:
 import argparse
 import datetime
 import json
+import os
 import platform
 import shlex
 import subprocess
@@ -211,6 +212,21 @@ def published_steps(paper: compare.Curves, budget: int) -> list[int]:
     return [int(step) for step in paper.timesteps if 0 < step <= budget]
 
 
+def run_train_command(path: Path) -> str | None:
+    """
+    :return: the command that trained a zoo run (the ``command.txt`` the zoo saved into it), with the interpreter
+        written ``python`` and every absolute path relative to the working directory; None if the run saved none
+    """
+    saved = next(path.glob("*/command.txt"), None)
+    if saved is None:
+        return None
+    words = shlex.split(saved.read_text())
+    if not words:
+        return None
+    portable = ["python"] + [os.path.relpath(word) if os.path.isabs(word) else word for word in words[1:]]
+    return shlex.join(portable)
+
+
 def run_seed(path: Path) -> int | None:
     """:return: the seed a zoo run trained with (its ``args.yml``), None if it recorded none"""
     seed = saved_yaml(path, "args.yml").get("seed")
@@ -224,7 +240,8 @@ def recorded_runs(recorded: dict | None, task: str, algo: str, names: list[str],
     :param seeds: their seeds
     :return: the runs of ``algo`` on ``task`` in ``recorded`` that are not on disk (neither the same folder nor the
         same seed): ``runs``, ``seeds``, ``action_repeats``, ``origins`` (each run's date, machine, versions and
-        command) and their ``curves`` (empty lists if there are none)
+        report command, and the command that trained it where the run saved one) and their ``curves`` (empty lists
+        if there are none)
     """
     kept: dict = {"runs": [], "seeds": [], "action_repeats": [], "origins": [], "rows": []}
     report = (recorded or {}).get("tasks", {}).get(task)
@@ -291,7 +308,8 @@ def task_report(
         ]
         report["runs"][algo] = names + kept[algo]["runs"]
         report["seeds"][algo] = seeds + kept[algo]["seeds"]
-        report["origins"][algo] = [here] * len(paths) + kept[algo]["origins"]
+        trained_by = [run_train_command(path) for path in paths]
+        report["origins"][algo] = [{**here, "train_command": command} for command in trained_by] + kept[algo]["origins"]
         if not report["runs"][algo]:
             raise FileNotFoundError(f"No {algo} run for {task}: none in {log_folder / algo}, none recorded")
     axis = compare.step_axis(namespace, task, action_repeats, [PAPER_CURVES[args.algo]])

@@ -531,9 +531,12 @@ def run_origins_text(result: Json) -> list[str]:
             for origin, seed, run in zip(origins, seeds, report["runs"][algo], strict=True):
                 if origin.get("command") == result.get("command") and origin.get("date") == result.get("date"):
                     continue
-                key = json.dumps(origin, sort_keys=True)
+                report_origin = {key: value for key, value in origin.items() if key != "train_command"}
+                key = json.dumps(report_origin, sort_keys=True)
                 label = f"{algo} {task} " + (f"seed {seed}" if seed is not None else f"``{run}``")
-                groups.setdefault(key, (origin, []))[1].append(label)
+                if origin.get("train_command"):
+                    label += f" (trained with ``{origin['train_command']}``)"
+                groups.setdefault(key, (report_origin, []))[1].append(label)
     lines = []
     for origin, labels in groups.values():
         lines += [

@@ -267,6 +267,8 @@ def write_replication_run(log_folder: Path, algo: str, run_id: int, task: str, r
     (run / env_name / "args.yml").write_text(yaml.dump(args))
     config = collections.OrderedDict(env_kwargs={"action_repeat": repeat}, n_timesteps=125000, policy="MlpPolicy")
     (run / env_name / "config.yml").write_text(yaml.dump(config))
+    train = f"{sys.executable} -m sb3_tdmpc.train --algo {algo} --env dmc/{task}-v0 --seed {run_id - 1} -f {log_folder}"
+    (run / env_name / "command.txt").write_text(train)
 
 
 def test_replication_report_against_the_published_seeds(tmp_path, capsys, monkeypatch):
@@ -366,16 +368,33 @@ def test_replication_report_merges_the_runs_of_an_earlier_report(tmp_path, capsy
         result["command"],
         earlier["command"],
     ]
+    # a run found on disk records the command that trained it, portable (no absolute path of this machine)
+    assert [origin["train_command"] for origin in report["origins"]["tdmpc"][:2]] == [
+        "python -m sb3_tdmpc.train --algo tdmpc --env dmc/cup-catch-v0 --seed 0 -f logs",
+        "python -m sb3_tdmpc.train --algo tdmpc --env dmc/cup-catch-v0 --seed 2 -f logs",
+    ]
     assert report["mean_within_authors_seeds"]["tdmpc"] == [True, False]  # 316.7 in [31, 870]; 890 below 891
     assert "| cup-catch | 40,000 | 890 [800, 950] (n=3) | 20 [20, 20] (n=2) |" in capsys.readouterr().out
     pages = load_benchmark("results_pages")
     page = "\n".join(pages.replication_page({"replication_tdmpc": result}))
-    assert "Read from an earlier report (the evaluations it stored): tdmpc cup-catch seed 1, sac cup-catch seed 0, " in page
+    trained = "python -m sb3_tdmpc.train --algo {} --env dmc/cup-catch-v0 --seed {} -f logs"
+    assert (
+        "Read from an earlier report (the evaluations it stored): "
+        f"tdmpc cup-catch seed 1 (trained with ``{trained.format('tdmpc', 1)}``), "
+        f"sac cup-catch seed 0 (trained with ``{trained.format('sac', 0)}``), "
+    ) in page
     assert f"``{earlier['command']}``" in page
     # a merge of the merged report keeps where each run came from
     replication.main([*arguments, "--output", "again.json", "--merge", "merged.json"])
     again = json.loads(Path("again.json").read_text())["tasks"]["cup-catch"]
     assert again["seeds"] == report["seeds"] and again["origins"]["tdmpc"][2]["command"] == earlier["command"]
+    # the runs read from merged.json now: their train commands are on the page, under merged.json's command
+    shutil.rmtree(logs)
+    write_replication_run(logs, "tdmpc", 4, "cup-catch", [200.0, 910.0], repeat=4)  # seed 3
+    write_replication_run(logs, "sac", 4, "cup-catch", [10.0, 20.0], repeat=4)
+    replication.main([*arguments, "--output", "fourth.json", "--merge", "merged.json"])
+    page = "\n".join(pages.replication_page({"replication_tdmpc": json.loads(Path("fourth.json").read_text())}))
+    assert f"tdmpc cup-catch seed 2 (trained with ``{trained.format('tdmpc', 2)}``)" in page
     with pytest.raises(SystemExit):
         replication.main([*arguments, "--merge", "missing.json"])
     Path("other.json").write_text(json.dumps({**earlier, "algo": "tdmpc2"}))
