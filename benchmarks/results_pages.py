@@ -341,6 +341,23 @@ def gemm_page(name: str, result: Json) -> list[str]:
     return lines
 
 
+def conv_layout_page(name: str, result: Json) -> list[str]:
+    """benchmarks/conv_layout.py: a forward and backward pass of each conv stack on channel-first and channels-last."""
+    rows = [
+        [
+            row["algo"],
+            f"{row['images']} x {'x'.join(map(str, row['shape']))}",
+            number(row["channel_first_ms"]),
+            number(row["channels_last_ms"]),
+            f"{row['speedup']:.2f}x",
+        ]
+        for row in result["results"]
+    ]
+    header = ["conv stack", "images", "channel-first ms", "channels-last ms", "speed-up"]
+    intro = "Milliseconds of a forward and backward pass (median), both layouts alternately on the same images."
+    return [*provenance(result), intro, "", *list_table(header, rows)]
+
+
 def planner_vs_prior_page(name: str, result: Json) -> list[str]:
     """benchmarks/planner_vs_prior.py: each checkpoint's return planning and with the policy prior alone."""
     runs = result["runs"]
@@ -719,6 +736,7 @@ PAGES: dict[str, Callable[[str, Json], list[str]]] = {
     "speed_": speed_page,
     "latency_": latency_page,
     "gemm_shapes_": gemm_page,
+    "conv_layout_": conv_layout_page,
     "planner_vs_prior_": planner_vs_prior_page,
     "multitask_": multitask_page,
     "adaptation_": adaptation_page,

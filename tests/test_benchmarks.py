@@ -155,6 +155,31 @@ def test_gemm_shapes_benchmark_times_every_shape_dtype_and_row_count(tmp_path):
     assert re.search(r"float32 +18x8 +24 ", result.stdout)
 
 
+def test_conv_layout_benchmark_times_both_layouts_of_each_conv_stack(tmp_path):
+    output = tmp_path / "conv_layout_cpu.json"
+    arguments = ["--images", "2", "3", "--repeats", "2", "--threads", "1", "--output", str(output)]
+    result = subprocess.run(
+        [sys.executable, "benchmarks/conv_layout.py", *arguments], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(output.read_text())
+    assert report["threads"] == 1 and report["command"].startswith("python benchmarks/conv_layout.py --images 2 3")
+    cells = [(row["algo"], row["shape"], row["images"]) for row in report["results"]]
+    assert cells == [
+        ("TDMPC2", [9, 64, 64], 2),
+        ("TDMPC2", [9, 64, 64], 3),
+        ("TDMPC", [9, 84, 84], 2),
+        ("TDMPC", [9, 84, 84], 3),
+    ]
+    for row in report["results"]:
+        assert [len(times) for times in row["samples_ms"].values()] == [2, 2]
+        assert row["channel_first_ms"] == pytest.approx(np.median(row["samples_ms"]["channel_first"]))
+        assert row["speedup"] == pytest.approx(row["channel_first_ms"] / row["channels_last_ms"])
+    assert re.search(r"TDMPC +3x9x84x84 +[0-9.]+ +[0-9.]+ +[0-9.]+x", result.stdout)
+    page = "\n".join(load_benchmark("results_pages").PAGES["conv_layout_"]("conv_layout_cpu", report))
+    assert "   * - TDMPC\n     - 3 x 9x84x84\n" in page and "1 torch thread" in page
+
+
 def test_product_in_halves_equals_the_whole_product():
     spec = importlib.util.spec_from_file_location("gemm_shapes", ROOT / "benchmarks" / "gemm_shapes.py")
     benchmark = importlib.util.module_from_spec(spec)

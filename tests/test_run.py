@@ -4,6 +4,7 @@ import os
 import time
 
 import gymnasium as gym
+from gymnasium import spaces
 import numpy as np
 import pytest
 import torch as th
@@ -13,7 +14,7 @@ from stable_baselines3.common.utils import get_linear_fn
 
 from sb3_tdmpc import TDMPC, TDMPC2
 from sb3_tdmpc.common.buffers import DictSequenceReplayBuffer, SequenceReplayBuffer
-from sb3_tdmpc.common.encoders import random_shift
+from sb3_tdmpc.common.encoders import PixelEncoder, TDMPCPixelEncoder, random_shift
 from tests.conftest import DictObsEnv, ImageObsEnv, small_kwargs
 
 
@@ -207,6 +208,28 @@ def test_random_shift_crops_the_replicate_padded_images_at_its_offsets():
     for image, (row, col) in enumerate(offsets.tolist()):
         assert th.equal(shifted[image], padded[image, :, row : row + 6, col : col + 5])
     assert shifted.is_contiguous()
+
+
+@pytest.mark.parametrize("encoder_class", [PixelEncoder, TDMPCPixelEncoder])
+def test_pixel_encoders_convolve_channels_last_with_the_values_and_gradients_of_channel_first(encoder_class):
+    th.manual_seed(0)
+    encoder = encoder_class(spaces.Box(0, 255, (6, 40, 40), np.uint8), num_channels=8).eval()
+    layouts = []
+    encoder.convs[0].register_forward_pre_hook(
+        lambda _, inputs: layouts.append(inputs[0].is_contiguous(memory_format=th.channels_last))
+    )
+    images = th.rand(2, 3, 6, 40, 40)  # (batch, time, C, H, W)
+    features = encoder(images)
+    assert layouts == [True] and features.shape == (2, 3, encoder.out_dim) and features.is_contiguous()
+    features.square().sum().backward()
+    grads = [param.grad.clone() for param in encoder.parameters()]
+    encoder.zero_grad()
+    centred = images.reshape(-1, 6, 40, 40) - (0.5 if encoder_class is PixelEncoder else 0.0)
+    reference = encoder.convs(centred.contiguous()).view(2, 3, -1)  # the stack on channel-first input
+    reference.square().sum().backward()
+    th.testing.assert_close(features, reference, rtol=1e-5, atol=1e-6)
+    for grad, param in zip(grads, encoder.parameters(), strict=True):
+        th.testing.assert_close(grad, param.grad, rtol=1e-4, atol=1e-6)
 
 
 def test_seed_phase_burst_reports_progress(capsys):

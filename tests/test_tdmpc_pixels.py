@@ -8,7 +8,7 @@ from torch import nn
 
 import sb3_tdmpc.tdmpc.policies as policies_module
 from sb3_tdmpc import TDMPC
-from sb3_tdmpc.common.encoders import TDMPCPixelEncoder, official_tdmpc_shift_pad
+from sb3_tdmpc.common.encoders import TDMPCPixelEncoder, channels_last, official_tdmpc_shift_pad
 from sb3_tdmpc.common.layers import Conv2d, Linear
 from sb3_tdmpc.tdmpc.policies import TDMPCCnnPolicy
 from tests.conftest import small_tdmpc_kwargs
@@ -52,7 +52,7 @@ def test_images_are_scaled_to_unit_range_not_centred_and_not_shifted_by_the_enco
     policy = cnn_policy().train()
     images = th.randint(0, 256, (2, 9, 84, 84), dtype=th.uint8)
     features = policy.world_model.encoder[0](policy.preprocess(images))
-    expected = policy.world_model.encoder[0].convs(images.float() / 255)
+    expected = policy.world_model.encoder[0].convs(channels_last(images.float() / 255))
     assert th.equal(features, expected)  # no -0.5 (TD-MPC2's), no random shift inside the encoder (train mode)
 
 
