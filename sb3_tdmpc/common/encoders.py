@@ -75,9 +75,7 @@ def channels_last(images: th.Tensor) -> th.Tensor:
     """
     :param images: (N, C, H, W) float images
     :return: the same images stored channels-last (NHWC in memory, same shape and values), the layout on which the
-        conv stacks run fastest: on one CPU thread a forward and backward pass of 256 images is 1.4x faster for
-        TD-MPC2's stack at 9x64x64 and 1.9x for TD-MPC's at 9x84x84 (``mkldnn`` kernels); GPUs' tensor-core
-        convolutions use the same layout
+        conv stacks run fastest on CPUs (``mkldnn`` kernels; ``benchmarks/conv_layout.py`` times both layouts)
     """
     return images.contiguous(memory_format=th.channels_last)
 
