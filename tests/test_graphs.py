@@ -14,7 +14,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from sb3_tdmpc import TDMPC, TDMPC2
 from sb3_tdmpc.envs import make_multitask_vec_env
 from sb3_tdmpc.common.graphs import GraphAdam, WholeGraphs, compile_options, graph_optimizer_step
-from tests.conftest import SMALL_TDMPC_KWARGS, small_kwargs
+from tests.conftest import SMALL_TDMPC_KWARGS, ImageObsEnv, small_kwargs
 
 # The ops that make a GPU wait for the host (or the host for the GPU).
 SYNC_OPS = ("_local_scalar_dense", "nonzero", "is_nonzero", "item")
@@ -58,6 +58,13 @@ def max_parameter_difference(a, b) -> float:
     first, second = dict(a.policy.named_parameters()), dict(b.policy.named_parameters())
     assert first.keys() == second.keys()
     return max(float((first[name] - second[name]).detach().abs().max()) for name in first)
+
+
+def fraction_within(a, b, tolerance: float) -> float:
+    """The fraction of all parameters of two models that differ by at most ``tolerance``."""
+    first, second = dict(a.policy.named_parameters()), dict(b.policy.named_parameters())
+    differences = th.cat([(first[name] - second[name]).detach().abs().flatten() for name in first])
+    return float((differences <= tolerance).float().mean())
 
 
 def test_compile_options():
@@ -155,21 +162,36 @@ def test_graph_q_scale_update_moves_as_eager_and_holds_on_a_skipped_step():
         pytest.param("multitask", "compiled", marks=pytest.mark.slow),  # its graphs compile for minutes on a CPU
         ("bfloat16", "graphs"),
         ("bfloat16", "compiled"),
+        ("pixels", "graphs"),
+        ("pixels", "compiled"),
+        ("tdmpc-pixels", "graphs"),
+        ("tdmpc-pixels", "compiled"),
     ],
 )
-def test_graph_path_equals_eager_multitask_and_bfloat16(setting, path):
+def test_graph_path_equals_eager_multitask_bfloat16_and_pixels(setting, path):
     """
     Updates agree to round-off (bfloat16's rounding reaches 1e-3 in 50 updates); plans of the same weights agree (two
     models whose weights differ by round-off may plan apart: the elites are a discrete choice). ``compiled``: the same
     graphs through ``torch.compile`` (aot_eager, fullgraph).
     """
-    kwargs = dict(algorithm_kwargs(TDMPC2), seed=0)
+    algo = TDMPC if setting == "tdmpc-pixels" else TDMPC2
+    kwargs = dict(algorithm_kwargs(algo), seed=0)
     if setting == "multitask":
 
         def env():
             return make_multitask_vec_env(["Pendulum-v1", "MountainCarContinuous-v0"], seed=0)
 
         policy, tolerance = "MultiInputPolicy", 1e-4
+    elif setting in ("pixels", "tdmpc-pixels"):  # the random shift of the update's images, channels-last convolutions
+
+        def env():
+            return ImageObsEnv()
+
+        # Adam moves a weight by about the learning rate (3e-4) whatever the size of its gradient: where a ReLU conv
+        # layer's gradient is near zero, its round-off moves the weight by up to twice that in either path.
+        policy, tolerance = "CnnPolicy", 2e-3
+        # every sample an elite: the barely trained model's values are near ties, which round-off breaks either way
+        kwargs["num_elites"] = kwargs["num_samples"]
     else:
 
         def env():
@@ -177,14 +199,16 @@ def test_graph_path_equals_eager_multitask_and_bfloat16(setting, path):
 
         policy, tolerance = "MlpPolicy", 1e-2
         kwargs["precision"] = "bfloat16-simulated"  # bfloat16's rounding on any CPU
-    eager = TDMPC2(policy, env(), **kwargs).learn(70)
+    eager = algo(policy, env(), **kwargs).learn(70)
     if path == "graphs":
-        graph = on_graph_path(TDMPC2(policy, env(), **kwargs)).learn(70)
+        graph = on_graph_path(algo(policy, env(), **kwargs)).learn(70)
     else:
-        graph = TDMPC2(policy, env(), compile={"backend": "aot_eager"}, **kwargs).learn(70)
+        graph = algo(policy, env(), compile={"backend": "aot_eager"}, **kwargs).learn(70)
         assert graph.whole_graphs is not None
     assert graph._n_updates == eager._n_updates > 20
     assert max_parameter_difference(eager, graph) < tolerance
+    if policy == "CnnPolicy":
+        assert fraction_within(eager, graph, 1e-4) > 0.99
     obs = eager.get_env().reset()
     action = eager.predict(obs, deterministic=True)[0]
     if path == "graphs":

@@ -351,6 +351,26 @@ def test_discrete_observation_spaces(observation_space, features):
     assert model.policy.preprocess(windows.observations, leading_dims=2).shape == (4, 5, features)
 
 
+def test_image_entries_and_their_scaling_follow_sb3_preprocessing():
+    from sb3_tdmpc.common.policies import image_entries
+
+    image = spaces.Box(0, 255, (3, 40, 40), np.uint8)
+    mixed = spaces.Dict(
+        {"image": image, "vector": spaces.Box(-1, 1, (3,)), "counts": spaces.Box(0, 10, (3, 40, 40), np.uint8)}
+    )
+    assert image_entries(mixed) == {"image": True, "vector": False, "counts": False}
+    assert image_entries(image) == {"": True} and image_entries(spaces.Box(-1, 1, (3,))) == {"": False}
+    policy = TDMPC2("CnnPolicy", ImageObsEnv(), **small_kwargs()).policy
+    assert policy.image_entries == policy.scaled_images == {"": True}
+    stored = th.tensor([0, 51, 255], dtype=th.uint8).view(3, 1, 1).expand(3, 40, 40)[None]
+    th.testing.assert_close(policy.preprocess(stored), stored.float() / 255)
+    kwargs = small_kwargs()
+    kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], "normalize_images": False}
+    unscaled = TDMPC2("CnnPolicy", ImageObsEnv(), **kwargs).policy
+    assert unscaled.image_entries == {"": True} and unscaled.scaled_images == {"": False}
+    th.testing.assert_close(unscaled.preprocess(stored), stored.float())
+
+
 def test_discrete_observations_one_hot():
     from sb3_tdmpc.tdmpc2.policies import preprocess_entry
 

@@ -12,7 +12,7 @@ import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
@@ -68,7 +68,20 @@ def check_observation_space(observation_space: spaces.Space, policy_name: str, a
         raise ValueError(f"{algorithm_name} 'MlpPolicy' got image observations {observation_space}: use 'CnnPolicy'.")
 
 
-def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, normalize_images: bool) -> th.Tensor:
+def image_entries(observation_space: spaces.Space) -> dict[str, bool]:
+    """
+    Which entries of an observation space are images to SB3's ``preprocess_obs`` (uint8 Box (C, H, W) or (H, W, C)
+    in [0, 255]), decided once per policy: the check reads the space's bounds with numpy, which a compiled graph
+    (``compile=True``) cannot trace.
+
+    :param observation_space: the policy's observation space
+    :return: per entry of a Dict space (``""`` for any other space), whether it is an image
+    """
+    entries = observation_space.spaces if isinstance(observation_space, spaces.Dict) else {"": observation_space}
+    return {key: isinstance(entry, spaces.Box) and is_image_space(entry) for key, entry in entries.items()}
+
+
+def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, scale_images: bool) -> th.Tensor:
     """
     SB3's preprocessing of one observation (``preprocess_obs``) for any number of leading (time, batch) dimensions:
     Box as float (images scaled to [0, 1]), Discrete and MultiDiscrete one-hot encoded, MultiBinary as float.
@@ -76,11 +89,11 @@ def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, nor
     :param obs: (*leading, *stored shape)
     :param space: its observation space
     :param leading_dims: number of leading dimensions
-    :param normalize_images: scale uint8 images to [0, 1]
+    :param scale_images: the entry is a uint8 image Box to scale to [0, 1] (:func:`image_entries`)
     :return: (*leading, *shape) for Box, (*leading, features) otherwise
     """
     if isinstance(space, spaces.Box):
-        return preprocess_obs(obs, space, normalize_images=normalize_images)  # type: ignore[return-value]
+        return obs.float() / 255.0 if scale_images else obs.float()
     flat = obs.reshape(*obs.shape[:leading_dims], -1)
     if isinstance(space, spaces.Discrete):
         return F.one_hot(flat.long().squeeze(-1) - int(space.start), num_classes=int(space.n)).float()
@@ -167,6 +180,12 @@ class PlanningPolicy(BasePolicy):
     # compile: the compiled plan and update (the algorithm sets them), None when eager.
     whole_graphs: "WholeGraphs | None" = None
 
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        # Per observation entry, whether it is an image and whether preprocessing scales it (decided outside any graph).
+        self.image_entries = image_entries(self.observation_space)
+        self.scaled_images = {key: image and self.normalize_images for key, image in self.image_entries.items()}
+
     @property
     def precision(self) -> str:
         """The dtype of the world model's matrix products, "float32", "bfloat16" or "bfloat16-simulated"."""
@@ -201,10 +220,10 @@ class PlanningPolicy(BasePolicy):
         """
         if isinstance(obs, dict):
             return {
-                key: preprocess_entry(value, self.observation_space[key], leading_dims, self.normalize_images)
+                key: preprocess_entry(value, self.observation_space[key], leading_dims, self.scaled_images[key])
                 for key, value in obs.items()
             }
-        return preprocess_entry(obs, self.observation_space, leading_dims, self.normalize_images)
+        return preprocess_entry(obs, self.observation_space, leading_dims, self.scaled_images[""])
 
     def plan(self, obs: PyTorchObs, warm_start_mean: th.Tensor, explore: bool, deterministic: bool = False) -> Plan:
         """

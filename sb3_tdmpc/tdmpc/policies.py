@@ -7,7 +7,6 @@ from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from sb3_tdmpc.common.encoders import (
@@ -200,7 +199,10 @@ class TDMPCMultiInputPolicy(TDMPCPolicy):
         """The random shift of :meth:`TDMPCCnnPolicy.augment` on each image entry; the other entries as they are."""
         if not isinstance(obs, dict):
             return obs
-        return {key: shift_images(value, self.observation_space[key], self.shift_pad) for key, value in obs.items()}  # type: ignore[index]
+        return {
+            key: shift_images(value, self.observation_space[key], self.image_entries[key], self.shift_pad)  # type: ignore[index]
+            for key, value in obs.items()
+        }
 
 
 class TDMPCCnnPolicy(TDMPCPolicy):
@@ -223,19 +225,20 @@ class TDMPCCnnPolicy(TDMPCPolicy):
         pixels and cropped back at a random offset.
         """
         assert isinstance(obs, th.Tensor)
-        return shift_images(obs, self.observation_space, self.shift_pad)  # type: ignore[arg-type]
+        return shift_images(obs, self.observation_space, self.image_entries[""], self.shift_pad)  # type: ignore[arg-type]
 
 
-def shift_images(obs: th.Tensor, space: spaces.Space, shift_pad: int | None) -> th.Tensor:
+def shift_images(obs: th.Tensor, space: spaces.Space, is_image: bool, shift_pad: int | None) -> th.Tensor:
     """
     The official TD-MPC ``RandomShiftsAug`` of preprocessed image observations, each image on its own.
 
     :param obs: (..., C, H, W) images of ``space``; returned as they are when ``space`` is no image space
     :param space: their observation space
+    :param is_image: whether ``space`` is an image space (the policy's ``image_entries``)
     :param shift_pad: largest shift in pixels (0: none); None: the official ``int(image size / 21)``
     :return: the shifted images, same shape
     """
-    if not is_image_space(space, check_channels=False):
+    if not is_image:
         return obs
     pad = official_tdmpc_shift_pad(space) if shift_pad is None else shift_pad  # type: ignore[arg-type]
     if pad <= 0:

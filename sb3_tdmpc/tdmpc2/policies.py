@@ -81,7 +81,7 @@ class PriorActor(nn.Module):
     def __init__(self, policy: "TDMPC2Policy", vec_normalize: VecNormalize | None = None):
         super().__init__()
         self.observation_space = policy.observation_space
-        self.normalize_images = policy.normalize_images
+        self.scaled_images = dict(policy.scaled_images)
         self.encoder = copy.deepcopy(policy.world_model.encoder)
         self.policy_prior = copy.deepcopy(policy.world_model.policy_prior)
         for network in (self.encoder, self.policy_prior):
@@ -112,7 +112,8 @@ class PriorActor(nn.Module):
         normalization = self.obs_normalizations[key] if key in self.obs_normalizations else None
         obs = obs if normalization is None else normalization(obs)
         space = self.observation_space[key] if isinstance(self.observation_space, spaces.Dict) else self.observation_space
-        return preprocess_entry(obs, space, leading_dims=1, normalize_images=self.normalize_images)
+        scale_images = self.scaled_images[key if isinstance(self.observation_space, spaces.Dict) else ""]
+        return preprocess_entry(obs, space, leading_dims=1, scale_images=scale_images)
 
     def forward(self, observation: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
         """
@@ -364,7 +365,9 @@ class TDMPC2Policy(PlanningPolicy):
         assert isinstance(obs, dict)
         observation_space: spaces.Dict = self.observation_space  # type: ignore[assignment]
         observation_entry = observation_space[OBSERVATION_KEY]
-        observation = preprocess_entry(obs[OBSERVATION_KEY], observation_entry, leading_dims, self.normalize_images)
+        observation = preprocess_entry(
+            obs[OBSERVATION_KEY], observation_entry, leading_dims, self.scaled_images[OBSERVATION_KEY]
+        )
         task_start = int(observation_space[TASK_KEY].start)  # type: ignore[attr-defined]
         task = obs[TASK_KEY].long().reshape(observation.shape[:leading_dims]) - task_start
         return observation, task
