@@ -29,7 +29,6 @@ different machines or days are reported together that way:
 import argparse
 import datetime
 import json
-import os
 import platform
 import shlex
 import subprocess
@@ -46,7 +45,7 @@ from sb3_tdmpc import compare
 from sb3_tdmpc.common.hardware import machine_summary
 from sb3_tdmpc.envs import dmc_id
 from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT
-from sb3_tdmpc.run_folders import saved_yaml
+from sb3_tdmpc.run_folders import run_command, saved_yaml
 from sb3_tdmpc.version import __version__
 from sb3_tdmpc.zoo import HYPERPARAMS_DIR
 
@@ -212,21 +211,6 @@ def published_steps(paper: compare.Curves, budget: int) -> list[int]:
     return [int(step) for step in paper.timesteps if 0 < step <= budget]
 
 
-def run_train_command(path: Path) -> str | None:
-    """
-    :return: the command that trained a zoo run (the ``command.txt`` the zoo saved into it), with the interpreter
-        written ``python`` and every absolute path relative to the working directory; None if the run saved none
-    """
-    saved = next(path.glob("*/command.txt"), None)
-    if saved is None:
-        return None
-    words = shlex.split(saved.read_text())
-    if not words:
-        return None
-    portable = ["python"] + [os.path.relpath(word) if os.path.isabs(word) else word for word in words[1:]]
-    return shlex.join(portable)
-
-
 def run_seed(path: Path) -> int | None:
     """:return: the seed a zoo run trained with (its ``args.yml``), None if it recorded none"""
     seed = saved_yaml(path, "args.yml").get("seed")
@@ -308,7 +292,7 @@ def task_report(
         ]
         report["runs"][algo] = names + kept[algo]["runs"]
         report["seeds"][algo] = seeds + kept[algo]["seeds"]
-        trained_by = [run_train_command(path) for path in paths]
+        trained_by = [run_command(path) for path in paths]
         report["origins"][algo] = [{**here, "train_command": command} for command in trained_by] + kept[algo]["origins"]
         if not report["runs"][algo]:
             raise FileNotFoundError(f"No {algo} run for {task}: none in {log_folder / algo}, none recorded")

@@ -490,6 +490,67 @@ def plot_compare(result: Json, path: Path) -> None:
     draw(curves, result["env"], f"mean eval {result['metric']}", path)
 
 
+def pixels_page(name: str, result: Json) -> list[str]:
+    """benchmarks/pixels.py: each algorithm's evaluations on a pixel id by step, random actions, the published point,
+    and each run's throughput by phase."""
+    lines = [*provenance(result)]
+    if result.get("conditions"):
+        lines += [f"Beside the runs: {result['conditions']}.", ""]
+    runs = result["runs"]
+    steps = sorted({step for report in runs.values() for step in report["eval_steps"]})
+    repeat = next(iter(runs.values()))["action_repeat"]
+    rows = []
+    for algo, report in runs.items():
+        values = dict(zip(report["eval_steps"], report["eval_returns"], strict=True))
+        rows.append([algo, f"{report['agent_steps']:,}", *(number(values.get(step, math.nan)) for step in steps)])
+    episodes = next(iter(runs.values()))["eval_episodes"]
+    header = ["algorithm", "agent steps trained", *(f"{step:,} ({repeat * step:,})" for step in steps)]
+    lines += [
+        f"{result['env']}: mean return of {episodes} deterministic evaluation episodes, by agent step (env step).",
+        "",
+        *list_table(header, rows),
+    ]
+    random = result["random_actions"]
+    if random["episodes"]:
+        lines += [
+            f"Random actions (the runs' seed-phase episodes): mean return {number(random['mean'])} over "
+            f"{random['episodes']} episodes, highest {number(random['max'])}.",
+            "",
+        ]
+    paper = result.get("published")
+    if paper:
+        lines += [
+            f"Published {paper['algo']} pixel curve (``{paper['file']}``), first evaluation: {paper['mean']} "
+            f"[{paper['min']}, {paper['max']}] over {paper['seeds']} seeds at {paper['agent_steps']:,} agent steps.",
+            "",
+        ]
+    speed_rows = []
+    for algo, report in runs.items():
+        speed = report["throughput"]
+        speed_rows.append(
+            [
+                algo,
+                f"{number(speed['seed_phase_env_steps_per_s'])} ({speed['seed_phase_episodes']})",
+                f"{number(speed['training_env_steps_per_s'])} ({speed['training_episodes']})",
+                f"{number(speed['eval_seconds_per_episode'])} ({speed['evaluations_timed']})",
+            ]
+        )
+    lines += [
+        "Throughput, from the runs' ``Monitor`` files (in brackets: the episodes, or evaluations, measured):",
+        "",
+        *list_table(["", "seed phase, env steps/s", "training, env steps/s", "seconds per evaluation episode"], speed_rows),
+    ]
+    return [*lines, *image(name, f"{result['env']} evaluations")]
+
+
+def plot_pixels(result: Json, path: Path) -> None:
+    curves = {
+        algo: (report["eval_steps"], np.asarray([report["eval_returns"]], dtype=float))
+        for algo, report in result["runs"].items()
+    }
+    draw_panels({result["env"]: curves}, "mean eval return", "agent steps", path)
+
+
 def replication_page(results: dict[str, Json]) -> list[str]:
     """benchmarks/replication.py: per task our mean beside the authors' seeds at the published points, then the IQM."""
     if not results:
@@ -741,6 +802,7 @@ PAGES: dict[str, Callable[[str, Json], list[str]]] = {
     "multitask_": multitask_page,
     "adaptation_": adaptation_page,
     "compare_": compare_page,
+    "pixels_": pixels_page,
     "fault_soak_": fault_soak_page,
     "mutation": mutation_page,
 }
@@ -748,6 +810,7 @@ PLOTS: dict[str, Callable[[Json, Path], None]] = {
     "learning_": plot_learning,
     "adaptation_": plot_adaptation,
     "compare_": plot_compare,
+    "pixels_": plot_pixels,
     REPLICATION_PREFIX: plot_replication,
 }
 

@@ -48,7 +48,7 @@ from scipy import stats
 from sb3_tdmpc.common.callbacks import short_task_name
 from sb3_tdmpc.envs import paper_task_name
 from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT, tdmpc_action_repeat
-from sb3_tdmpc.run_folders import run_env_kwargs, saved_model_timesteps, saved_yaml
+from sb3_tdmpc.run_folders import continued_run, run_env_kwargs, saved_model_timesteps, saved_yaml
 
 # Where to look for the published curves (``<algo>/<task>.csv``) when --paper-results is not given.
 PAPER_RESULTS_ENV_VAR = "SB3_TDMPC_PAPER_RESULTS"
@@ -358,10 +358,10 @@ def continued_runs(candidates: list[Path]) -> set[Path]:
     """
     continued = set()
     for path in candidates:
-        trained_agent = saved_yaml(path, "args.yml").get("trained_agent") or ""
-        if trained_agent:
-            agent = Path(trained_agent).resolve()
-            continued.update(run for run in candidates if run.resolve() in agent.parents)
+        earlier = continued_run(path)
+        if earlier is not None:
+            folder = earlier.resolve()
+            continued.update(run for run in candidates if run.resolve() in (folder, *folder.parents))
     return continued
 
 

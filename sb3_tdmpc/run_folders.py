@@ -1,7 +1,9 @@
 """Reading the run folders the zoo writes (``<log folder>/<algo>/<env>_<id>/``) without running code from them."""
 
 import json
+import os
 import re
+import shlex
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -64,3 +66,41 @@ def zoo_runs(algo_folder: Path, env_name: str) -> list[Path]:
     """:return: the zoo run folders ``<env_name>_<id>`` of ``algo_folder``, by id"""
     pattern = re.compile(rf"{re.escape(env_name)}_\d+")
     return sorted((path for path in algo_folder.glob(f"{env_name}_*") if pattern.fullmatch(path.name)), key=run_id)
+
+
+def run_command(run: Path) -> str | None:
+    """
+    :return: the command that trained a zoo run (the ``command.txt`` the zoo saved into it), with the interpreter
+        written ``python`` and every absolute path relative to the working directory; None if the run saved none
+    """
+    saved = next(run.glob("*/command.txt"), None)
+    if saved is None:
+        return None
+    words = shlex.split(saved.read_text())
+    if not words:
+        return None
+    return shlex.join(["python"] + [os.path.relpath(word) if os.path.isabs(word) else word for word in words[1:]])
+
+
+def continued_run(run: Path) -> Path | None:
+    """
+    :return: the run folder whose model a zoo run continued (``train -i <run>/<model>.zip``, its ``args.yml``'s
+        ``trained_agent``, relative to the working directory as the zoo reads it), None for a run trained from scratch
+    """
+    trained_agent = saved_yaml(run, "args.yml").get("trained_agent") or ""
+    return Path(trained_agent).parent if trained_agent else None
+
+
+def run_chain(run: Path) -> list[Path]:
+    """
+    :return: the runs that a zoo run continues, oldest first, and the run itself (``train -i`` one after the other)
+    :raises FileNotFoundError: when a continued run folder is gone
+    """
+    chain = [run]
+    while (earlier := continued_run(chain[0])) is not None:
+        if not earlier.is_dir():
+            raise FileNotFoundError(f"{chain[0]} continues {earlier}, which does not exist (its model was moved?)")
+        if earlier.resolve() in (path.resolve() for path in chain):
+            raise ValueError(f"{chain[0]} continues {earlier}, a run of its own chain")
+        chain.insert(0, earlier)
+    return chain

@@ -11,6 +11,7 @@ import re
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -599,3 +600,92 @@ def test_mutation_testing_kills_a_changed_operator_and_names_the_equivalent_surv
     # a --coverage file traced on other test files is refused (its mutants would count as not covered)
     result = subprocess.run([*command, "--test-files", "tests/test_planner.py"], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 1 and "holds no test of tests/test_planner.py" in result.stderr, result.stderr[-3000:]
+
+
+PIXEL_ENV = "dmc-finger-spin-pixels-v0"
+
+
+def write_pixel_run(
+    logs: Path, algo: str, run_id: int, episodes: list[tuple[int, float, float]], model: dict, continues: Path | None = None
+) -> Path:
+    """
+    A zoo run folder of ``dmc/finger-spin-pixels-v0`` with a ``Monitor`` file of ``episodes`` (length, return, time
+    since the run's start), its final model's ``data`` and, for a run continued with ``train -i``, the model it loaded.
+    """
+    run = logs / algo / f"{PIXEL_ENV}_{run_id}"
+    (run / PIXEL_ENV).mkdir(parents=True)
+    lines = ['#{"t_start": 0.0, "env_id": "dmc/finger-spin-pixels-v0"}', "r,l,t"]
+    (run / "0.monitor.csv").write_text("\n".join([*lines, *(f"{r},{length},{t}" for length, r, t in episodes)]) + "\n")
+    with zipfile.ZipFile(run / f"{PIXEL_ENV}.zip", "w") as archive:
+        archive.writestr("data", json.dumps(model))
+    args = collections.OrderedDict(eval_episodes=3, eval_freq=40, n_eval_envs=1, n_timesteps=85, seed=0)
+    if continues is not None:
+        args["trained_agent"] = str(continues / f"{PIXEL_ENV}.zip")
+    (run / PIXEL_ENV / "args.yml").write_text(yaml.dump(args))
+    (run / PIXEL_ENV / "config.yml").write_text(yaml.dump(collections.OrderedDict(policy="CnnPolicy")))
+    command = f"{sys.executable} -m sb3_tdmpc.train --algo {algo} --env dmc/finger-spin-pixels-v0 -f {logs} -n 85"
+    (run / PIXEL_ENV / "command.txt").write_text(command + ("" if continues is None else f" -i {continues}"))
+    return run
+
+
+def test_pixels_report_follows_continued_runs_and_times_each_phase(tmp_path, monkeypatch, capsys):
+    pixels = load_benchmark("pixels")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    # 10-step episodes, 20 seed steps, an evaluation (3 episodes) every 40 steps; the first run stops at step 55
+    first = write_pixel_run(
+        logs,
+        "tdmpc2",
+        1,
+        [(10, 1.0, 5.0), (10, 3.0, 6.0), (10, 0.0, 50.0), (10, 0.0, 60.0), (10, 0.0, 82.0)],
+        {"num_timesteps": 55, "learning_starts": 20},
+    )
+    second = write_pixel_run(
+        logs,
+        "tdmpc2",
+        2,
+        [(10, 0.0, 100.0), (10, 0.0, 110.0), (10, 0.0, 126.0)],
+        {"num_timesteps": 85, "learning_starts": 20},
+        continues=first,
+    )
+    np.savez(second / "evaluations", timesteps=[40, 80], results=[[0.0] * 3, [300.0] * 3], ep_lengths=[[10] * 3] * 2)
+    sac = write_pixel_run(logs, "sac", 1, [(10, 2.0, 4.0), (10, 4.0, 8.0)], {"num_timesteps": 20, "learning_starts": 5})
+    np.savez(sac / "evaluations", timesteps=[10], results=[[7.0] * 3], ep_lengths=[[10] * 3])
+    output = Path("pixels.json")
+    pixels.main(["--algos", "tdmpc2", "sac", "-f", str(logs), "--conditions", "nothing else", "--output", str(output)])
+    result = json.loads(output.read_text())
+    report = result["runs"]["tdmpc2"]
+    assert report["runs"] == [f"logs/tdmpc2/{PIXEL_ENV}_1", f"logs/tdmpc2/{PIXEL_ENV}_2"]
+    assert len(report["commands"]) == 2 and all(
+        command.startswith("python -m sb3_tdmpc.train") for command in report["commands"]
+    )
+    assert report["eval_steps"] == [40, 80] and report["eval_returns"] == [0.0, 300.0] and report["agent_steps"] == 85
+    assert report["seed_phase_returns"] == [1.0, 3.0] and report["action_repeat"] == 2
+    speed = report["throughput"]
+    # seed phase: the second episode only (the first holds the run's start), 10 agent steps = 20 env steps in 1 s
+    assert speed["seed_phase_env_steps_per_s"] == pytest.approx(20.0) and speed["seed_phase_episodes"] == 1
+    # training: (30, 40] and (65, 75], 10 s each; (20, 30] holds the seed-phase updates, (55, 65] a run's start
+    assert speed["training_env_steps_per_s"] == pytest.approx(2.0) and speed["training_episodes"] == 2
+    # (40, 50] took 22 s, (75, 85] 16 s: 12 s and 6 s beyond a training episode, over 3 evaluation episodes each
+    assert speed["eval_seconds_per_episode"] == pytest.approx(3.0) and speed["evaluations_timed"] == 2
+    assert result["runs"]["sac"]["eval_returns"] == [7.0] and result["runs"]["sac"]["throughput"]["training_episodes"] == 0
+    assert result["random_actions"] == {"episodes": 2, "mean": 2.0, "max": 3.0}
+    assert result["published"]["agent_steps"] == 100000 and result["published"]["seeds"] == 3
+    assert 977 <= result["published"]["min"] <= result["published"]["mean"] <= result["published"]["max"] <= 990
+    assert result["conditions"] == "nothing else" and str(tmp_path) not in output.read_text()
+    assert re.search(r"^tdmpc2 +0\.0 +300\.0$", capsys.readouterr().out, re.MULTILINE)
+    pages = load_benchmark("results_pages")
+    page = "\n".join(pages.pixels_page("pixels_finger-spin-pixels", result))
+    assert "40 (80)" in page and "     - 300" in page and "mean return 2 over 2 episodes, highest 3" in page
+    pages.plot_pixels(result, tmp_path / "pixels.png")
+    assert (tmp_path / "pixels.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pixels_report_refuses_a_chain_whose_earlier_run_is_gone(tmp_path, monkeypatch):
+    pixels = load_benchmark("pixels")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    second = write_pixel_run(logs, "tdmpc2", 2, [(10, 0.0, 1.0)], {"num_timesteps": 10}, continues=logs / "tdmpc2" / "gone")
+    np.savez(second / "evaluations", timesteps=[10], results=[[0.0] * 3], ep_lengths=[[10] * 3])
+    with pytest.raises(FileNotFoundError, match="gone, which does not exist"):
+        pixels.main(["--algos", "tdmpc2", "-f", str(logs), "--output", "pixels.json"])

@@ -1,0 +1,268 @@
+"""
+Pixel runs of several algorithms on one pixel env id, beside each other: the evaluations of each algorithm's latest
+zoo run in a log folder (a run continued with ``train -i`` reported with the runs it continues), the returns of
+random actions on the task (the seed-phase episodes of the runs), TD-MPC2's published pixel curve at its first
+evaluation, and the throughput each run had, read from its ``Monitor`` files: environment steps per second in the
+seed phase (random actions: simulation and rendering), in training (one update and one action per agent step) and
+seconds per evaluation episode. Prints the tables and writes ``benchmarks/results/pixels_<task>.json``.
+
+The runs are trained with the zoo, one ``train`` command per algorithm (or ``python -m sb3_tdmpc.compare``), and
+may be continued any number of times from their last save (``-i <run>/<env>.zip`` with the rest of the steps):
+
+    python -m sb3_tdmpc.train --algo tdmpc2 --env dmc/finger-spin-pixels-v0 --seed 0 -f logs/pixels \\
+        --eval-freq 2500 --eval-episodes 3 --n-eval-envs 1 -n 10000 --save-replay-buffer --num-threads 1
+    python benchmarks/pixels.py --env dmc/finger-spin-pixels-v0 --algos tdmpc2 sac -f logs/pixels
+
+``--conditions`` records what else ran on the machine beside the runs (their throughput depends on it).
+"""
+
+import argparse
+import datetime
+import json
+import platform
+import shlex
+import sys
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import stable_baselines3
+from huggingface_sb3 import EnvironmentName
+
+from sb3_tdmpc import compare
+from sb3_tdmpc.common.hardware import machine_summary
+from sb3_tdmpc.envs import paper_task_name
+from sb3_tdmpc.run_folders import run_chain, run_command, saved_model_timesteps, saved_yaml
+from sb3_tdmpc.version import __version__
+
+RESULTS_DIR = Path(__file__).parent / "results"
+PUBLISHED_ALGO = "tdmpc2"  # the published pixel curves are TD-MPC2's (tdmpc2/<task>-pixels.csv)
+
+
+@dataclass
+class Episode:
+    """
+    One training episode of a run, as its ``Monitor`` recorded it.
+
+    :param start: agent steps done before it (of the whole chain of runs)
+    :param end: agent steps done after it
+    :param seconds: wall-clock seconds from the end of the previous episode (or from the start of its run) to its end
+    :param episode_return: its return
+    :param first_of_run: whether it is the first episode of a run (its time holds the start: loading, and the rest of
+        a continued run's seed-phase updates)
+    """
+
+    start: int
+    end: int
+    seconds: float
+    episode_return: float
+    first_of_run: bool
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="dmc/finger-spin-pixels-v0", help="the pixel env id the runs trained on")
+    parser.add_argument("--algos", nargs="+", default=["tdmpc2", "sac"])
+    parser.add_argument("-f", "--log-folder", default="logs/pixels", help="the zoo log folder of the runs")
+    parser.add_argument("--conditions", default="", help="what else ran on the machine beside the runs")
+    parser.add_argument("--output", type=Path, help="results file (default: benchmarks/results/pixels_<task>.json)")
+    return parser.parse_args(argv)
+
+
+def model_data(path: Path) -> dict:
+    """:return: the ``data`` entry of a model file saved by SB3 (its attributes, JSON), {} if it cannot be read"""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return {}
+
+
+def run_start_step(run: Path) -> int:
+    """:return: the agent steps a run started from: those of the model it continued (``train -i``), else 0"""
+    trained_agent = saved_yaml(run, "args.yml").get("trained_agent") or ""
+    if not trained_agent:
+        return 0
+    steps = saved_model_timesteps(Path(trained_agent))
+    if steps is None:
+        raise FileNotFoundError(f"{run} continues {trained_agent}, whose step count cannot be read")
+    return steps
+
+
+def chain_episodes(chain: list[Path]) -> list[Episode]:
+    """
+    :param chain: runs, oldest first, each continuing the one before (:func:`~sb3_tdmpc.run_folders.run_chain`)
+    :return: the finished episodes of all of them (an episode cut by the end of a run is not in its ``Monitor``)
+    """
+    episodes = []
+    for run in chain:
+        monitors = sorted(run.glob("*.monitor.csv"))
+        if len(monitors) != 1:
+            raise ValueError(f"{run}: {len(monitors)} monitor files; the throughput is read from runs with one env")
+        frame = pd.read_csv(monitors[0], skiprows=1)
+        step, previous_time = run_start_step(run), 0.0
+        for index, row in enumerate(frame.itertuples()):
+            episodes.append(Episode(step, step + int(row.l), float(row.t) - previous_time, float(row.r), index == 0))
+            step, previous_time = step + int(row.l), float(row.t)
+    return episodes
+
+
+def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[int], eval_episodes: int, repeat: int) -> dict:
+    """
+    Environment steps per second of a run's episodes, by phase. An evaluation at step ``E`` runs inside the episode
+    that holds agent step ``E + 1`` (the callback runs after step ``E``, after the ``Monitor`` has recorded an
+    episode ending there), as do the seed-phase updates of the TD-MPC family after step ``learning_starts``.
+
+    :param episodes: the run's episodes (:func:`chain_episodes`)
+    :param learning_starts: agent steps of random actions before the first update
+    :param eval_steps: agent steps at which the run was evaluated
+    :param eval_episodes: episodes per evaluation
+    :param repeat: simulator steps per agent step (the env's action repeat)
+    :return: per phase the env steps per second and the episodes measured; seconds per evaluation episode (the time of
+        an episode holding an evaluation beyond that of a training episode of its length)
+    """
+
+    def holds(episode: Episode, step: int) -> bool:
+        return episode.start <= step < episode.end
+
+    seed = [episode for episode in episodes if episode.end <= learning_starts and not episode.first_of_run]
+    training, with_eval = [], []
+    for episode in episodes:
+        if episode.first_of_run or episode.end <= learning_starts or holds(episode, learning_starts):
+            continue
+        evaluations = sum(holds(episode, step) for step in eval_steps)
+        (training if evaluations == 0 else with_eval if evaluations == 1 else []).append(episode)
+
+    def rate(selected: list[Episode]) -> float | None:
+        seconds = sum(episode.seconds for episode in selected)
+        return repeat * sum(episode.end - episode.start for episode in selected) / seconds if seconds > 0 else None
+
+    training_rate = rate(training)
+    eval_seconds = None
+    if training_rate is not None and with_eval:
+        extra = [episode.seconds - repeat * (episode.end - episode.start) / training_rate for episode in with_eval]
+        eval_seconds = float(np.mean(extra)) / eval_episodes
+    return {
+        "seed_phase_env_steps_per_s": rate(seed),
+        "seed_phase_episodes": len(seed),
+        "training_env_steps_per_s": training_rate,
+        "training_episodes": len(training),
+        "eval_seconds_per_episode": eval_seconds,
+        "evaluations_timed": len(with_eval) if eval_seconds is not None else 0,
+    }
+
+
+def run_report(run: Path, env_id: str) -> dict:
+    """:return: a run's chain, commands, evaluations, seed-phase returns and throughput"""
+    chain = run_chain(run)
+    with np.load(run / "evaluations.npz") as log:
+        eval_steps = [int(step) for step in log["timesteps"]]
+        returns = log["results"].mean(axis=1)
+        eval_episodes = int(log["results"].shape[1])
+    model = run / f"{EnvironmentName(env_id)}.zip"
+    data = model_data(model) if model.is_file() else {}
+    steps = int(data.get("num_timesteps", episodes_end(chain)))
+    learning_starts = int(data.get("learning_starts", 0))
+    repeat = compare.run_action_repeat(run, env_id)
+    episodes = chain_episodes(chain)
+    seed_returns = [episode.episode_return for episode in episodes if episode.end <= learning_starts]
+    return {
+        "runs": [compare.portable_path(path, path.parents[1]) for path in chain],
+        "commands": [command for command in map(run_command, chain) if command],
+        "seed": saved_yaml(run, "args.yml").get("seed"),
+        "action_repeat": repeat,
+        "agent_steps": steps,
+        "learning_starts": learning_starts,
+        "eval_steps": eval_steps,
+        "eval_returns": [round(float(value), 1) for value in returns],
+        "eval_episodes": eval_episodes,
+        "seed_phase_returns": seed_returns,
+        "throughput": throughput(episodes, learning_starts, eval_steps, eval_episodes, repeat),
+    }
+
+
+def episodes_end(chain: list[Path]) -> int:
+    """:return: the agent steps at the end of the last finished episode of a chain"""
+    episodes = chain_episodes(chain)
+    return episodes[-1].end if episodes else 0
+
+
+def published(env_id: str) -> dict | None:
+    """:return: TD-MPC2's published pixel curve at its first evaluation after step 0 (mean, lowest and highest seed)"""
+    task = paper_task_name(env_id)
+    curves = None if task is None else compare.load_paper_curves(compare.PAPER_RESULTS_DEFAULT, PUBLISHED_ALGO, task, "reward")
+    if curves is None:
+        return None
+    index = int(np.argmax(curves.timesteps > 0))
+    scores = curves.scores[:, index]
+    return {
+        "algo": PUBLISHED_ALGO,
+        "file": f"{compare.portable_path(compare.PAPER_RESULTS_DEFAULT, compare.PACKAGE_DIR)}/{PUBLISHED_ALGO}/{task}.csv",
+        "agent_steps": int(curves.timesteps[index]),
+        "mean": round(float(np.nanmean(scores)), 1),
+        "min": round(float(np.nanmin(scores)), 1),
+        "max": round(float(np.nanmax(scores)), 1),
+        "seeds": int(np.isfinite(scores).sum()),
+    }
+
+
+def print_tables(result: dict) -> None:
+    steps = sorted({step for report in result["runs"].values() for step in report["eval_steps"]})
+    print(f"{result['env']}: mean return of each evaluation, by agent step")
+    print("algo".ljust(10) + "".join(f"{step:>10,}" for step in steps))
+    for algo, report in result["runs"].items():
+        values = dict(zip(report["eval_steps"], report["eval_returns"], strict=True))
+        print(algo.ljust(10) + "".join(f"{values[step]:>10.1f}" if step in values else f"{'':>10}" for step in steps))
+    random = result["random_actions"]
+    if random["episodes"]:
+        print(f"random actions: {random['mean']:.1f} over {random['episodes']} episodes")
+    if result["published"]:
+        paper = result["published"]
+        print(f"published {paper['algo']}: {paper['mean']} [{paper['min']}, {paper['max']}] at {paper['agent_steps']:,}")
+    print("\nthroughput (env steps/s): seed phase, training; seconds per evaluation episode")
+    for algo, report in result["runs"].items():
+        speed = report["throughput"]
+        cells = [speed["seed_phase_env_steps_per_s"], speed["training_env_steps_per_s"], speed["eval_seconds_per_episode"]]
+        print(algo.ljust(10) + "".join(f"{'n/a' if cell is None else f'{cell:.3g}':>12}" for cell in cells))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    env_name = EnvironmentName(args.env)
+    namespace = argparse.Namespace(algos=args.algos, log_folder=args.log_folder, seeds=1)
+    runs = {algo: paths[-1] for algo, paths in compare.latest_runs(namespace, env_name).items()}
+    reports = {algo: run_report(run, args.env) for algo, run in runs.items()}
+    seed_returns = [value for report in reports.values() for value in report["seed_phase_returns"]]
+    task = paper_task_name(args.env) or str(env_name)
+    command_line = shlex.join(["python", "benchmarks/pixels.py", *(sys.argv[1:] if argv is None else argv)])
+    result = {
+        "env": args.env,
+        "date": datetime.date.today().isoformat(),
+        "machine": machine_summary("cpu"),
+        "versions": {
+            "python": platform.python_version(),
+            "sb3_tdmpc": __version__,
+            "stable_baselines3": stable_baselines3.__version__,
+        },
+        "conditions": args.conditions,
+        "training_commands": [command for report in reports.values() for command in report["commands"]],
+        "command": command_line,
+        "runs": reports,
+        "random_actions": {
+            "episodes": len(seed_returns),
+            "mean": round(float(np.mean(seed_returns)), 1) if seed_returns else None,
+            "max": max(seed_returns) if seed_returns else None,
+        },
+        "published": published(args.env),
+    }
+    print_tables(result)
+    output = args.output or RESULTS_DIR / f"pixels_{task}.json"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(result, indent=2))
+    print(f"results written to {output}")
+
+
+if __name__ == "__main__":
+    main()
