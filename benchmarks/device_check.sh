@@ -10,10 +10,11 @@
 #   4. the TD-MPC2 replication (benchmarks/replication.py: dmc/reacher-easy-v0, cup-catch, walker-walk, 3 seeds each,
 #      100k steps, all 9 runs side by side) for as long as its time limit allows: the steps and eval return each run
 #      reached (its log folder, $OUT/replication, can be reported later with replication.py --plot-only);
-#   5. with --pixels only (its own call, 540 s): TDMPC2 beside SAC from pixels on dmc/cartpole-swingup-pixels-v0 with
-#      the same compare command, 100k environment steps (50k agent steps at action repeat 2) against TD-MPC2's published
-#      pixel curve, for as long as its time limit allows: the steps, env steps/s and eval return each run reached
-#      (its log folder, $OUT/pixels, can be reported later with compare --plot-only);
+#   5. with --pixels only (its own call, 540 s): TDMPC2 beside SAC and TDMPC from pixels on dmc/finger-spin-pixels-v0
+#      with the same compare command, each at its zoo entry's protocol, toward the first point of TD-MPC2's published
+#      pixel curve (100k agent steps at action repeat 2), for as long as its time limit allows; then
+#      benchmarks/pixels.py on the runs (pixels.json): the steps, env steps/s by phase and eval returns each run
+#      reached (its log folder, $OUT/pixels, can be continued with train -i and reported again);
 # then a summary table. Everything is written under $OUT (the device tool's output folder) or
 # benchmarks/results/device_check/. Each step has a time limit, so the script ends in time even if a step is slow.
 #
@@ -54,8 +55,9 @@ if [[ $quick == 1 ]]; then
   first_run_extra=(-n 150 -params "${train_params[@]}")
   pixel_args=(-n 40 --eval-freq 40 --eval-episodes 1
     --algo-args tdmpc2 "-params learning_starts:20 policy_kwargs:dict(model_size=1,num_channels=8) num_samples:16 num_elites:4 num_pi_trajs:2 iterations:1 horizon:2 batch_size:4 buffer_size:500"
-    --algo-args sac "-params learning_starts:20 batch_size:4 buffer_size:500")
-  pixel_train_args="--env-kwargs task_kwargs:dict(time_limit=0.4)"  # episodes of 40 env steps (20 agent steps)
+    --algo-args sac "-params learning_starts:20 batch_size:4 buffer_size:500"
+    --algo-args tdmpc "-params learning_starts:20 policy_kwargs:dict(latent_dim=16,mlp_dim=32,num_channels=4) num_samples:16 num_elites:4 iterations:1 horizon:2 batch_size:4 buffer_size:500")
+  pixel_train_args="--env-kwargs task_kwargs:dict(time_limit=0.8)"  # episodes of 40 env steps (20 agent steps)
 else
   sizes=(1 5); repeats=5; learn_steps=20; train_steps=20000; eval_freq=5000; eval_episodes=3
   train_params=()
@@ -63,7 +65,7 @@ else
   limits=(60 80 180 90 120 40 0)  # 570 s in all: within one 10-minute call of the device tool
   compile_sizes=(1 5 48)
   first_run_extra=()
-  pixel_args=(-n 50000 --eval-freq 5000 --eval-episodes 3)  # 100k env steps, an evaluation every 10k
+  pixel_args=(-n 100000 --eval-freq 2500 --eval-episodes 3)  # 200k env steps, an evaluation every 5k
   pixel_train_args=""
 fi
 if [[ -n $only_replication ]]; then
@@ -124,13 +126,15 @@ fi
 
 pixels_status=skipped; pixels_seconds=1
 if [[ ${limits[6]} -gt 0 ]]; then
-echo "== 5. TDMPC2 beside SAC from pixels on $device: dmc/cartpole-swingup-pixels-v0 (stops at its time limit: ${limits[6]} s)"
+echo "== 5. TDMPC2, SAC and TDMPC from pixels on $device: dmc/finger-spin-pixels-v0 (stops at its time limit: ${limits[6]} s)"
 start=$(date +%s)
-timeout "${limits[6]}" $python -m sb3_tdmpc.compare --algos tdmpc2 sac --env dmc/cartpole-swingup-pixels-v0 --seeds 1 \
-  --jobs 2 "${pixel_args[@]}" -f "$out/pixels" --train-args "--device $device $pixel_train_args" -o "$out/pixels/compare" \
+timeout "${limits[6]}" $python -m sb3_tdmpc.compare --algos tdmpc2 sac tdmpc --env dmc/finger-spin-pixels-v0 --seeds 1 \
+  --jobs 3 "${pixel_args[@]}" -f "$out/pixels" --train-args "--device $device $pixel_train_args" -o "$out/pixels/compare" \
   > "$out/pixels.log" 2>&1
 pixels_status=$?
 pixels_seconds=$(($(date +%s) - start))
+$python benchmarks/pixels.py --env dmc/finger-spin-pixels-v0 --algos tdmpc2 sac tdmpc -f "$out/pixels" \
+  --conditions "the three runs side by side on one $device" --output "$out/pixels.json" >> "$out/pixels.log" 2>&1
 tail -8 "$out/pixels.log"
 fi
 
@@ -194,21 +198,15 @@ if replication_status != "skipped":
         rows.append((f"replication {path.parent.name}", f"last evaluation {last}"))
 if pixels_status != "skipped":
     pixels = "finished" if pixels_status == "0" else f"stopped by its time limit (exit {pixels_status})"
-    rows.append(("pixels", f"{pixels} after {pixels_seconds} s wall, see pixels.log (TD-MPC2's published curve in pixels/compare)"))
-    for algo in ("tdmpc2", "sac"):
-        for run in sorted(Path(out, "pixels", algo).glob("*_[0-9]*")):
-            monitor = run / "0.monitor.csv"
-            # Monitor rows after its two header lines: return, length (agent steps), time since the start; action repeat 2
-            lines = monitor.read_text().splitlines()[2:] if monitor.is_file() else []
-            episodes = [[float(value) for value in line.split(",")[:3]] for line in lines if line]
-            steps = int(sum(length for _, length, _ in episodes))
-            speed = f"{2 * steps / episodes[-1][2]:.1f} env steps/s" if episodes else "no episode finished"
-            last = "none"
-            if (run / "evaluations.npz").is_file():
-                with np.load(run / "evaluations.npz") as log:
-                    if len(log["timesteps"]):
-                        last = f"env step {2 * int(log['timesteps'][-1])}: {log['results'][-1].mean():.0f}"
-            rows.append((f"pixels {algo} {run.name}", f"{2 * steps} env steps in finished episodes ({speed}), last evaluation {last}"))
+    rows.append(("pixels", f"{pixels} after {pixels_seconds} s wall, see pixels.log and pixels.json"))
+    report = json.loads(Path(out, "pixels.json").read_text()) if Path(out, "pixels.json").is_file() else {"runs": {}}
+    for algo, run in report["runs"].items():
+        speed = run["throughput"]["training_env_steps_per_s"]
+        speed = "no training episode timed" if speed is None else f"training {speed:.1f} env steps/s"
+        last = "none"
+        if run["eval_steps"]:
+            last = f"agent step {run['eval_steps'][-1]}: {run['eval_returns'][-1]:.0f}"
+        rows.append((f"pixels {algo}", f"{run['agent_steps']} agent steps ({speed}), last evaluation {last}"))
 width = max(len(name) for name, _ in rows)
 for name, value in rows:
     print(f"{name:<{width}}  {value}")

@@ -1,6 +1,7 @@
 """
 Pixel runs of several algorithms on one pixel env id, beside each other: the evaluations of each algorithm's latest
-zoo run in a log folder (a run continued with ``train -i`` reported with the runs it continues), the returns of
+zoo run in a log folder (the run of the highest id; a run continued with ``train -i`` is reported with the runs it
+continues), the returns of
 random actions on the task (the seed-phase episodes of the runs), TD-MPC2's published pixel curve at its first
 evaluation, and the throughput each run had, read from its ``Monitor`` files: environment steps per second in the
 seed phase (random actions: simulation and rendering), in training (one update and one action per agent step) and
@@ -34,7 +35,7 @@ from huggingface_sb3 import EnvironmentName
 from sb3_tdmpc import compare
 from sb3_tdmpc.common.hardware import machine_summary
 from sb3_tdmpc.envs import paper_task_name
-from sb3_tdmpc.run_folders import run_chain, run_command, saved_model_timesteps, saved_yaml
+from sb3_tdmpc.run_folders import run_chain, run_command, saved_model_timesteps, saved_yaml, zoo_runs
 from sb3_tdmpc.version import __version__
 
 RESULTS_DIR = Path(__file__).parent / "results"
@@ -157,10 +158,12 @@ def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[i
 def run_report(run: Path, env_id: str) -> dict:
     """:return: a run's chain, commands, evaluations, seed-phase returns and throughput"""
     chain = run_chain(run)
-    with np.load(run / "evaluations.npz") as log:
-        eval_steps = [int(step) for step in log["timesteps"]]
-        returns = log["results"].mean(axis=1)
-        eval_episodes = int(log["results"].shape[1])
+    eval_steps, returns, eval_episodes = [], np.zeros(0), int(saved_yaml(run, "args.yml").get("eval_episodes") or 1)
+    if (run / "evaluations.npz").is_file():  # a run stopped before its first evaluation has none
+        with np.load(run / "evaluations.npz") as log:
+            eval_steps = [int(step) for step in log["timesteps"]]
+            returns = log["results"].mean(axis=1)
+            eval_episodes = int(log["results"].shape[1]) if len(eval_steps) else eval_episodes
     model = run / f"{EnvironmentName(env_id)}.zip"
     data = model_data(model) if model.is_file() else {}
     steps = int(data.get("num_timesteps", episodes_end(chain)))
@@ -231,8 +234,12 @@ def print_tables(result: dict) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     env_name = EnvironmentName(args.env)
-    namespace = argparse.Namespace(algos=args.algos, log_folder=args.log_folder, seeds=1)
-    runs = {algo: paths[-1] for algo, paths in compare.latest_runs(namespace, env_name).items()}
+    runs = {}
+    for algo in args.algos:
+        found = zoo_runs(Path(args.log_folder) / algo, str(env_name))
+        if not found:
+            raise FileNotFoundError(f"No {algo} run of {args.env} in {args.log_folder}/{algo}")
+        runs[algo] = found[-1]
     reports = {algo: run_report(run, args.env) for algo, run in runs.items()}
     seed_returns = [value for report in reports.values() for value in report["seed_phase_returns"]]
     task = paper_task_name(args.env) or str(env_name)

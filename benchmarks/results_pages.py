@@ -498,17 +498,20 @@ def pixels_page(name: str, result: Json) -> list[str]:
         lines += [f"Beside the runs: {result['conditions']}.", ""]
     runs = result["runs"]
     steps = sorted({step for report in runs.values() for step in report["eval_steps"]})
-    repeat = next(iter(runs.values()))["action_repeat"]
+    repeats = {report["action_repeat"] for report in runs.values()}
+    repeat = repeats.pop() if len(repeats) == 1 else None  # env steps beside agent steps when all runs share it
     rows = []
     for algo, report in runs.items():
         values = dict(zip(report["eval_steps"], report["eval_returns"], strict=True))
-        rows.append([algo, f"{report['agent_steps']:,}", *(number(values.get(step, math.nan)) for step in steps)])
+        cells = [number(values.get(step, math.nan)) for step in steps]
+        rows.append([algo, str(report["action_repeat"]), f"{report['agent_steps']:,}", *cells])
     episodes = next(iter(runs.values()))["eval_episodes"]
-    header = ["algorithm", "agent steps trained", *(f"{step:,} ({repeat * step:,})" for step in steps)]
+    columns = [f"{step:,}" if repeat is None else f"{step:,} ({repeat * step:,})" for step in steps]
+    unit = "agent step" if repeat is None else "agent step (env step)"
     lines += [
-        f"{result['env']}: mean return of {episodes} deterministic evaluation episodes, by agent step (env step).",
+        f"{result['env']}: mean return of {episodes} deterministic evaluation episodes, by {unit}.",
         "",
-        *list_table(header, rows),
+        *list_table(["algorithm", "action repeat", "agent steps trained", *columns], rows),
     ]
     random = result["random_actions"]
     if random["episodes"]:

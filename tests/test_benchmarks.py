@@ -51,11 +51,13 @@ def test_device_check_dry_run_on_cpu(tmp_path):
     assert re.search(r"training eval return +step 300: -?\d+", summary)
     assert re.search(r"replication +finished", summary)
     assert re.search(r"replication dmc-reacher-easy-v0_1 +last evaluation step 200: \d+", summary)
-    # pixels: both algorithms through compare, episodes of 20 agent steps, the evaluation at agent step 40
+    # pixels: the three algorithms through compare, episodes of 20 agent steps, the evaluation at agent step 40
     assert re.search(r"pixels +finished after \d+ s wall", summary)
-    for algo in ("tdmpc2", "sac"):
-        row = rf"pixels {algo} dmc-cartpole-swingup-pixels-v0_1 +80 env steps in finished episodes \([\d.]+ env steps/s\)"
-        assert re.search(row + r", last evaluation env step 80: \d+", summary), summary
+    for algo in ("tdmpc2", "sac", "tdmpc"):
+        row = rf"pixels {algo} +40 agent steps \((training [\d.]+ env steps/s|no training episode timed)\)"
+        assert re.search(row + r", last evaluation agent step 40: \d+", summary), summary
+    pixels = json.loads((tmp_path / "pixels.json").read_text())
+    assert list(pixels["runs"]) == ["tdmpc2", "sac", "tdmpc"] and pixels["env"] == "dmc/finger-spin-pixels-v0"
     for name in ("speed_cpu.json", "tests.log", "train.log", "device.txt"):
         assert (tmp_path / name).is_file(), name
 
