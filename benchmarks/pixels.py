@@ -159,17 +159,21 @@ def run_report(run: Path, env_id: str) -> dict:
     """:return: a run's chain, commands, evaluations, seed-phase returns and throughput"""
     chain = run_chain(run)
     eval_steps, returns, eval_episodes = [], np.zeros(0), int(saved_yaml(run, "args.yml").get("eval_episodes") or 1)
-    if (run / "evaluations.npz").is_file():  # a run stopped before its first evaluation has none
-        with np.load(run / "evaluations.npz") as log:
+    # a continued run writes the evaluations of the runs it continues with its own, from its first evaluation on
+    evaluated = next((path for path in reversed(chain) if (path / "evaluations.npz").is_file()), None)
+    if evaluated is not None:
+        with np.load(evaluated / "evaluations.npz") as log:
             eval_steps = [int(step) for step in log["timesteps"]]
             returns = log["results"].mean(axis=1)
             eval_episodes = int(log["results"].shape[1]) if len(eval_steps) else eval_episodes
-    model = run / f"{EnvironmentName(env_id)}.zip"
-    data = model_data(model) if model.is_file() else {}
-    steps = int(data.get("num_timesteps", episodes_end(chain)))
-    learning_starts = int(data.get("learning_starts", 0))
-    repeat = compare.run_action_repeat(run, env_id)
+    # the final models of the chain, newest first (a run still training has saved none yet)
+    models = [path / f"{EnvironmentName(env_id)}.zip" for path in reversed(chain)]
+    data = [model_data(model) for model in models if model.is_file()]
+    learning_starts = int(data[0].get("learning_starts", 0)) if data else 0
     episodes = chain_episodes(chain)
+    finished = episodes[-1].end if episodes else 0
+    steps = int(model_data(models[0]).get("num_timesteps", finished)) if models[0].is_file() else finished
+    repeat = compare.run_action_repeat(run, env_id)
     seed_returns = [episode.episode_return for episode in episodes if episode.end <= learning_starts]
     return {
         "runs": [compare.portable_path(path, path.parents[1]) for path in chain],
@@ -184,12 +188,6 @@ def run_report(run: Path, env_id: str) -> dict:
         "seed_phase_returns": seed_returns,
         "throughput": throughput(episodes, learning_starts, eval_steps, eval_episodes, repeat),
     }
-
-
-def episodes_end(chain: list[Path]) -> int:
-    """:return: the agent steps at the end of the last finished episode of a chain"""
-    episodes = chain_episodes(chain)
-    return episodes[-1].end if episodes else 0
 
 
 def published(env_id: str) -> dict | None:

@@ -691,3 +691,19 @@ def test_pixels_report_refuses_a_chain_whose_earlier_run_is_gone(tmp_path, monke
     np.savez(second / "evaluations", timesteps=[10], results=[[0.0] * 3], ep_lengths=[[10] * 3])
     with pytest.raises(FileNotFoundError, match="gone, which does not exist"):
         pixels.main(["--algos", "tdmpc2", "-f", str(logs), "--output", "pixels.json"])
+
+
+def test_pixels_report_of_a_continued_run_still_before_its_first_evaluation(tmp_path, monkeypatch):
+    """The evaluations come from the run it continues, the steps from its finished episodes (it saved no model yet)."""
+    pixels = load_benchmark("pixels")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    first = write_pixel_run(logs, "tdmpc2", 1, [(10, 1.0, 1.0), (10, 2.0, 2.0)], {"num_timesteps": 20, "learning_starts": 20})
+    np.savez(first / "evaluations", timesteps=[20], results=[[5.0] * 3], ep_lengths=[[10] * 3])
+    second = write_pixel_run(logs, "tdmpc2", 2, [(10, 0.0, 30.0), (10, 0.0, 40.0)], {}, continues=first)
+    (second / f"{PIXEL_ENV}.zip").unlink()
+    pixels.main(["--algos", "tdmpc2", "-f", str(logs), "--output", "pixels.json"])
+    report = json.loads(Path("pixels.json").read_text())["runs"]["tdmpc2"]
+    assert report["eval_steps"] == [20] and report["eval_returns"] == [5.0]
+    assert report["agent_steps"] == 40 and report["learning_starts"] == 20
+    assert report["throughput"]["training_env_steps_per_s"] == pytest.approx(2.0)  # (30, 40] in 10 s
