@@ -495,7 +495,7 @@ def pixels_page(name: str, result: Json) -> list[str]:
     and each run's throughput by phase."""
     lines = [*provenance(result)]
     if result.get("conditions"):
-        lines += [f"Beside the runs: {result['conditions']}.", ""]
+        lines += [f"Conditions: {result['conditions']}.", ""]
     runs = result["runs"]
     steps = sorted({step for report in runs.values() for step in report["eval_steps"]})
     repeats = {report["action_repeat"] for report in runs.values()}
@@ -541,7 +541,9 @@ def pixels_page(name: str, result: Json) -> list[str]:
     lines += [
         "Throughput, from the runs' ``Monitor`` files (in brackets: the episodes, or evaluations, measured):",
         "",
-        *list_table(["", "seed phase, env steps/s", "training, env steps/s", "seconds per evaluation episode"], speed_rows),
+        *list_table(
+            ["algorithm", "seed phase, env steps/s", "training, env steps/s", "seconds per evaluation episode"], speed_rows
+        ),
     ]
     return [*lines, *image(name, f"{result['env']} evaluations")]
 
