@@ -26,7 +26,6 @@ import datetime
 import json
 import math
 import os
-import platform
 import re
 import shlex
 import signal
@@ -632,8 +631,7 @@ def soak(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from sb3_tdmpc.common.hardware import machine_summary
-    from sb3_tdmpc.version import __version__
+    from sb3_tdmpc.common.hardware import library_versions, machine_summary
 
     if args.log_folder is not None:
         args.log_folder.mkdir(parents=True, exist_ok=True)
@@ -648,11 +646,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": shlex.join(["python", "benchmarks/fault_soak.py", *command]),
         "date": datetime.date.today().isoformat(),
         "machine": machine_summary("cpu"),
-        "versions": {
-            "python": platform.python_version(),
-            "sb3_tdmpc": __version__,
-            "stable_baselines3": stable_baselines3.__version__,
-        },
+        "versions": library_versions(),
         **report,
     }
     output.parent.mkdir(parents=True, exist_ok=True)

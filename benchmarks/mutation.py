@@ -33,7 +33,6 @@ import importlib.util
 import json
 import linecache
 import os
-import platform
 import random
 import shlex
 import signal
@@ -632,18 +631,10 @@ def machine_and_versions() -> dict[str, Any]:
         code = 1
         try:
             os.close(read_end)
-            import stable_baselines3
+            from sb3_tdmpc.common.hardware import library_versions, machine_summary
 
-            from sb3_tdmpc import __version__
-            from sb3_tdmpc.common.hardware import machine_summary
-
-            versions = {
-                "python": platform.python_version(),
-                "sb3_tdmpc": __version__,
-                "stable_baselines3": stable_baselines3.__version__,
-            }
             with os.fdopen(write_end, "w") as pipe:
-                json.dump({"machine": machine_summary("cpu"), "versions": versions}, pipe)
+                json.dump({"machine": machine_summary("cpu"), "versions": library_versions()}, pipe)
             code = 0
         finally:
             os._exit(code)

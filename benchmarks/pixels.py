@@ -20,7 +20,6 @@ may be continued any number of times from their last save (``-i <run>/<env>.zip`
 import argparse
 import datetime
 import json
-import platform
 import shlex
 import sys
 import zipfile
@@ -29,14 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import stable_baselines3
 from huggingface_sb3 import EnvironmentName
 
 from sb3_tdmpc import compare
-from sb3_tdmpc.common.hardware import machine_summary
+from sb3_tdmpc.common.hardware import library_versions, machine_summary
 from sb3_tdmpc.envs import paper_task_name
 from sb3_tdmpc.run_folders import run_chain, run_command, saved_model_timesteps, saved_yaml, zoo_runs
-from sb3_tdmpc.version import __version__
 
 RESULTS_DIR = Path(__file__).parent / "results"
 PUBLISHED_ALGO = "tdmpc2"  # the published pixel curves are TD-MPC2's (tdmpc2/<task>-pixels.csv)
@@ -246,11 +243,7 @@ def main(argv: list[str] | None = None) -> None:
         "env": args.env,
         "date": datetime.date.today().isoformat(),
         "machine": machine_summary("cpu"),
-        "versions": {
-            "python": platform.python_version(),
-            "sb3_tdmpc": __version__,
-            "stable_baselines3": stable_baselines3.__version__,
-        },
+        "versions": library_versions(),
         "conditions": args.conditions,
         "training_commands": [command for report in reports.values() for command in report["commands"]],
         "command": command_line,

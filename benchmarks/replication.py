@@ -29,24 +29,21 @@ different machines or days are reported together that way:
 import argparse
 import datetime
 import json
-import platform
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
-import stable_baselines3
 import yaml
 from huggingface_sb3 import EnvironmentName
 from scipy import stats
 
 from sb3_tdmpc import compare
-from sb3_tdmpc.common.hardware import machine_summary
+from sb3_tdmpc.common.hardware import library_versions, machine_summary
 from sb3_tdmpc.envs import dmc_id
 from sb3_tdmpc.envs.dmc import PAPER_ACTION_REPEAT
 from sb3_tdmpc.run_folders import run_command, saved_yaml
-from sb3_tdmpc.version import __version__
 from sb3_tdmpc.zoo import HYPERPARAMS_DIR
 
 RESULTS_DIR = Path(__file__).parent / "results"
@@ -434,11 +431,7 @@ def main(argv: list[str] | None = None) -> None:
     here = {
         "date": datetime.date.today().isoformat(),
         "machine": machine_summary(),
-        "versions": {
-            "python": platform.python_version(),
-            "sb3_tdmpc": __version__,
-            "stable_baselines3": stable_baselines3.__version__,
-        },
+        "versions": library_versions(),
         "command": command_line,
     }
     commands, reports = {}, {}

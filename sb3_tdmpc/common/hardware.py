@@ -1,14 +1,16 @@
-"""What machine a benchmark ran on, for its results file: results from different CPUs differ in speed and, through
-``precision="auto"``, in what they compute (bfloat16 products only where the CPU has them natively)."""
+"""What machine and libraries a benchmark ran on, for its results file: results from different CPUs differ in speed
+and, through ``precision="auto"``, in what they compute (bfloat16 products only where the CPU has them natively)."""
 
 import os
 import platform
 from pathlib import Path
 
+import stable_baselines3
 import torch as th
 from stable_baselines3.common.utils import get_device
 
 from sb3_tdmpc.common.precision import native_bfloat16, resolve_precision
+from sb3_tdmpc.version import __version__
 
 
 def cpu_name() -> str:
@@ -39,4 +41,13 @@ def machine_summary(device: th.device | str = "auto") -> dict[str, object]:
         "auto_precision": resolve_precision("auto", device),
         "torch": th.__version__,
         "platform": platform.platform(),
+    }
+
+
+def library_versions() -> dict[str, str]:
+    """:return: the versions of Python, of this package and of Stable-Baselines3 (torch's is in :func:`machine_summary`)"""
+    return {
+        "python": platform.python_version(),
+        "sb3_tdmpc": __version__,
+        "stable_baselines3": stable_baselines3.__version__,
     }
