@@ -141,7 +141,8 @@ def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[i
     eval_seconds = None
     if training_rate is not None and with_eval:
         extra = [episode.seconds - repeat * (episode.end - episode.start) / training_rate for episode in with_eval]
-        eval_seconds = float(np.mean(extra)) / eval_episodes
+        # an evaluation cheaper than the spread of the training episodes' times cannot be told from it: not reported
+        eval_seconds = float(np.mean(extra)) / eval_episodes if np.mean(extra) > 0 else None
     return {
         "seed_phase_env_steps_per_s": rate(seed),
         "seed_phase_episodes": len(seed),
