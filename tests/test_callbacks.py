@@ -3,11 +3,12 @@
 import os
 import signal
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_tdmpc import TDMPC2
 from sb3_tdmpc.common.callbacks import EvalAfterUpdatesCallback, WholeCheckpointCallback
@@ -149,6 +150,48 @@ def test_an_evaluation_owed_when_training_stopped_runs_when_it_continues(tmp_pat
         # the burst runs before the model acts again (the seed phase is over), 200 then at once; the episode under way
         # at 300 restarts (300-500): 400 after its updates; SB3 collects the episode under way at 600 to its end (700)
         assert recorder.updates == [200, 400, 600] and continued.num_timesteps == 700
+
+
+class InterruptedEvaluationEnv(gym.Wrapper):
+    """Raises KeyboardInterrupt (a Ctrl-C) at its ``at``-th step, once: a stop that lands during an evaluation."""
+
+    def __init__(self, env: gym.Env, at: int):
+        super().__init__(env)
+        self.at, self.steps = at, 0
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == self.at:
+            raise KeyboardInterrupt
+        return super().step(action)
+
+
+def test_an_evaluation_a_stop_cut_short_runs_first_when_training_continues(tmp_path):
+    # Updates every step: a Ctrl-C 50 steps into the evaluation due at step 60 keeps it owed with the model, which the
+    # continued run evaluates before it acts or updates again, recorded at 60, then the one due at 120.
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **small_kwargs())
+    stopping_env = DummyVecEnv([lambda: InterruptedEvaluationEnv(gym.make("Pendulum-v1"), at=50)])
+    evaluation = EvalAfterUpdatesCallback(stopping_env, eval_freq=60, n_eval_episodes=1, log_path=str(tmp_path))
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(200, callback=evaluation)
+    updates = model._n_updates
+    assert model.num_timesteps == 60 and updates > 0 and model.owed_evaluations == [[60, 60, updates]]
+    assert not (tmp_path / "evaluations.npz").exists()
+    model.save(tmp_path / "stopped")
+    model.save_replay_buffer(tmp_path / "stopped_buffer")
+
+    continued = TDMPC2.load(tmp_path / "stopped", env=model.get_env())
+    continued.load_replay_buffer(tmp_path / "stopped_buffer")
+    recorder, eval_env = UpdatesAtEvaluation(), make_vec_env("Pendulum-v1", n_envs=1, seed=1)
+    evaluation = EvalAfterUpdatesCallback(
+        eval_env, eval_freq=60, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=recorder
+    )
+    continued.learn(60, callback=evaluation, reset_num_timesteps=False)
+    with np.load(tmp_path / "evaluations.npz") as log:
+        np.testing.assert_array_equal(log["timesteps"], [60, 120])
+    # 60 as it was due, then 120 after the updates of steps 61-119 (one each; the step cut at 60 was not trained on)
+    assert recorder.updates == [updates, updates + 59]
+    assert continued.owed_evaluations == []
 
 
 @pytest.mark.parametrize("train_freq, stopped_at", [(1, 60), ((1, "episode"), 201)])

@@ -53,11 +53,12 @@ class EvalAfterUpdatesCallback(EvalCallback):
 
     Either way an evaluation is recorded (``evaluations.npz``, the log, the printout) at the step at which it was due,
     as the official code labels its evaluations, and a model that goes on learning (``learn(reset_num_timesteps=False)``)
-    keeps its schedule. An evaluation that is due but waits for its updates is also kept in the model
-    (``model.owed_evaluations``, saved with it), so a run stopped in between (a Ctrl-C, SIGTERM, a checkpoint it
-    continues from) still runs it when it continues, after the next updates (at once where the continued model finishes
-    an interrupted seed-phase burst first). When a late evaluation asks to stop training (``callback_after_eval``,
-    ``callback_on_new_best``), training stops at the next env step. Same arguments as ``EvalCallback``.
+    keeps its schedule. An evaluation that is due but waits for its updates, or that a stop cuts short, is also kept in
+    the model (``model.owed_evaluations``, saved with it), so a run stopped in between (a Ctrl-C, SIGTERM, a checkpoint
+    it continues from) still runs it when it continues: after the next updates (at once where the continued model
+    finishes an interrupted seed-phase burst first), or, where the model updates every step, before it acts again. When
+    a late evaluation asks to stop training (``callback_after_eval``, ``callback_on_new_best``), training stops at the
+    next env step. Same arguments as ``EvalCallback``.
     """
 
     def __init__(self, *args: Any, **kwargs: Any):
@@ -122,29 +123,40 @@ class EvalAfterUpdatesCallback(EvalCallback):
         continue_training, self._continue_training = self._continue_training, True
         model_calls = self.n_calls + self._calls_offset
         if self.eval_freq > 0 and model_calls % self.eval_freq == 0:
-            if not self._updates_after_episodes():
-                return self._evaluate_as_due((model_calls, self.num_timesteps)) and continue_training
             self._pending.append((model_calls, self.num_timesteps, self.model._n_updates))
+            self._store_pending()
+            if not self._updates_after_episodes():
+                return self._run_pending() and continue_training
+        return continue_training
+
+    def _run_pending(self, updated_only: bool = False) -> bool:
+        """
+        Run the evaluations waiting in ``_pending``, first due first, each kept owed until it has run (a stop during an
+        evaluation leaves it owed).
+
+        :param updated_only: run only those whose episode has been updated on (the model trained after their step)
+        :return: whether training should continue (no evaluation runs after one that stops training)
+        """
+        continue_training = True
+        while self._pending and continue_training:
+            model_calls, num_timesteps, updates = self._pending[0]
+            if updated_only and not (self.num_timesteps > num_timesteps and self.model._n_updates > updates):
+                break
+            continue_training = self._evaluate_as_due((model_calls, num_timesteps))
+            self._pending.pop(0)
+            if not continue_training:
+                self._pending.clear()
             self._store_pending()
         return continue_training
 
     def _on_rollout_start(self) -> None:
-        # the evaluations whose episode has been updated on: the model trained after their step
-        while self._pending and self.num_timesteps > self._pending[0][1] and self.model._n_updates > self._pending[0][2]:
-            model_calls, num_timesteps, _ = self._pending[0]
-            continue_training = self._evaluate_as_due((model_calls, num_timesteps))
-            self._pending.pop(0)  # once it ran: a stop during the evaluation leaves it owed
-            if not continue_training:
-                self._continue_training = False
-                self._pending.clear()  # training stops: no evaluation after the one that stopped it
-            self._store_pending()
+        # Updates after episodes: the evaluations whose episode has been updated on. Updates every step: an evaluation
+        # that a stop cut short, at once (the model continues from that stop, as it was when the evaluation was due).
+        if self._pending and not self._run_pending(updated_only=self._updates_after_episodes()):
+            self._continue_training = False
 
     def _on_training_end(self) -> None:
-        while self._pending:
-            model_calls, num_timesteps, _ = self._pending[0]
-            self._evaluate_as_due((model_calls, num_timesteps))
-            self._pending.pop(0)
-            self._store_pending()
+        self._run_pending()
 
     def _evaluate_as_due(self, due_at: tuple[int, int]) -> bool:
         """
