@@ -6,9 +6,11 @@ call in "GEMM-GFLOP-equivalents" (lower is faster; independent of how fast the c
 
     git worktree add /tmp/base HEAD~3
     python benchmarks/speed_ab.py /tmp/base . --size 5 --rounds 3
+    MUJOCO_GL=egl python benchmarks/speed_ab.py /tmp/base . --env dmc/finger-spin-pixels-v0 --fill 300
 
-Prints the median per tree for a 1-env ``predict`` (one MPPI plan) and one gradient update, and writes JSON
-(default ``benchmarks/results/speed_ab.json``).
+Prints the median per tree for a 1-env ``predict`` (one MPPI plan) and one gradient update of TDMPC2 on ``--env``
+(``CnnPolicy`` on image observations, else ``MlpPolicy``; the replay buffer first filled with ``--fill`` random steps),
+and writes JSON (default ``benchmarks/results/speed_ab.json``).
 """
 
 import argparse
@@ -22,17 +24,20 @@ from pathlib import Path
 CHILD = r"""
 import json, sys, time
 import numpy as np, torch as th, gymnasium as gym
-tree, size, repeats = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+tree, size, repeats, env_id, fill = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], int(sys.argv[5])
 sys.path.insert(0, tree)
 import sb3_tdmpc
 from sb3_tdmpc import TDMPC2
-model = TDMPC2("MlpPolicy", gym.make("HalfCheetah-v5"), policy_kwargs=dict(model_size=size), learning_starts=1000, seed=0)
-model.learn(1000, log_interval=None)
+from stable_baselines3.common.preprocessing import is_image_space
+env = gym.make(env_id)
+policy = "CnnPolicy" if is_image_space(env.observation_space) else "MlpPolicy"
+model = TDMPC2(policy, env, policy_kwargs=dict(model_size=size), learning_starts=fill, buffer_size=max(fill, 1000), seed=0)
+model.learn(fill, log_interval=None)
 model.seed_updates_done = True  # skip the one-off burst of pretraining updates (trees before 6097ae3)
 model.seed_updates_completed = model.learning_starts  # (later trees)
-obs = np.random.default_rng(0).normal(size=(1, 17)).astype(np.float32)
+obs = env.reset(seed=0)[0][None]
 a, b = th.randn(2048, 2048), th.randn(2048, 2048)
-out = {"package": sb3_tdmpc.__file__}
+out = {"package": sb3_tdmpc.__file__, "policy": policy}
 for name, fn in [("plan", lambda: model.predict(obs)), ("update", lambda: model.train(1, model.batch_size))]:
     fn(); fn()
     work = []
@@ -45,11 +50,10 @@ print(json.dumps(out))
 """
 
 
-def run_tree(tree: Path, size: int, repeats: int) -> dict:
+def run_tree(tree: Path, size: int, repeats: int, env_id: str, fill: int) -> dict:
     """One child process timing ``tree``: GEMM-GFLOP-equivalents of each plan and update."""
-    result = subprocess.run(
-        [sys.executable, "-c", CHILD, str(tree), str(size), str(repeats)], capture_output=True, text=True, check=False
-    )
+    command = [sys.executable, "-c", CHILD, str(tree), str(size), str(repeats), env_id, str(fill)]
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"timing {tree} failed:\n{result.stderr[-3000:]}")
     report = json.loads(result.stdout.strip().splitlines()[-1])
@@ -58,10 +62,23 @@ def run_tree(tree: Path, size: int, repeats: int) -> dict:
     return report
 
 
+def tree_label(tree: Path) -> str:
+    """:return: the commit checked out in ``tree`` (``+``: with uncommitted changes), else the folder's name"""
+    head = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        return tree.name
+    changes = subprocess.run(
+        ["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+    )
+    return head.stdout.strip() + ("+" if changes.stdout.strip() else "")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("trees", nargs=2, type=Path, help="two source tree roots (containing sb3_tdmpc/): before, after")
     parser.add_argument("--size", type=int, default=5, help="model size")
+    parser.add_argument("--env", default="HalfCheetah-v5", help="env id (image observations: CnnPolicy)")
+    parser.add_argument("--fill", type=int, default=1000, help="random steps in the replay buffer before timing")
     parser.add_argument("--rounds", type=int, default=3, help="alternating runs per tree")
     parser.add_argument("--repeats", type=int, default=9, help="timed calls per run")
     parser.add_argument("--output", type=Path, default=Path("benchmarks/results/speed_ab.json"))
@@ -73,13 +90,14 @@ def main() -> None:
     samples: dict[str, dict[str, list[float]]] = {str(t): {"plan": [], "update": []} for t in args.trees}
     for round_index in range(args.rounds):
         for tree in args.trees:
-            report = run_tree(tree, args.size, args.repeats)
+            report = run_tree(tree, args.size, args.repeats, args.env, args.fill)
             for name in ("plan", "update"):
                 samples[str(tree)][name] += report[name]
             print(f"round {round_index + 1}/{args.rounds} {tree}: done", flush=True)
 
     before, after = (samples[str(t)] for t in args.trees)
-    print(f"\nmodel size {args.size}: GEMM-GFLOP-equivalents per call (time x GEMM throughput; lower is faster),")
+    print(f"\n{args.env}, {report['policy']}, model size {args.size}: GEMM-GFLOP-equivalents per call")
+    print("(time x GEMM throughput; lower is faster),")
     print("median [quartiles] over all calls of all rounds")
     print(f"{'call':<8} {'before':>20} {'after':>20} {'change':>8}")
     summary: dict[str, dict[str, float]] = {}
@@ -93,7 +111,15 @@ def main() -> None:
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(
         json.dumps(
-            {"trees": [str(t) for t in args.trees], "size": args.size, "summary": summary, "samples": samples}, indent=2
+            {
+                "trees": [tree_label(t) for t in args.trees],
+                "env": args.env,
+                "policy": report["policy"],
+                "size": args.size,
+                "summary": summary,
+                "samples": samples,
+            },
+            indent=2,
         )
     )
     print(f"written to {args.output}")

@@ -207,7 +207,7 @@ def test_random_shift_crops_the_replicate_padded_images_at_its_offsets():
     padded = th.nn.functional.pad(images, (2, 2, 2, 2), mode="replicate")
     for image, (row, col) in enumerate(offsets.tolist()):
         assert th.equal(shifted[image], padded[image, :, row : row + 6, col : col + 5])
-    assert shifted.is_contiguous()
+    assert shifted.is_contiguous(memory_format=th.channels_last)  # as the conv stacks take them
 
 
 @pytest.mark.parametrize("encoder_class", [PixelEncoder, TDMPCPixelEncoder])
@@ -369,6 +369,16 @@ def test_image_entries_and_their_scaling_follow_sb3_preprocessing():
     unscaled = TDMPC2("CnnPolicy", ImageObsEnv(), **kwargs).policy
     assert unscaled.image_entries == {"": True} and unscaled.scaled_images == {"": False}
     th.testing.assert_close(unscaled.preprocess(stored), stored.float())
+
+
+def test_image_scaling_returns_a_new_tensor_and_leaves_its_input_alone():
+    from sb3_tdmpc.common.policies import preprocess_entry
+
+    space = gym.spaces.Box(0, 255, (3, 40, 40), np.uint8)
+    stored = th.randint(0, 256, (2, 3, 40, 40), dtype=th.uint8)
+    th.testing.assert_close(preprocess_entry(stored, space, 1, True), stored.float() / 255, rtol=0, atol=0)
+    given = th.full((1, 3, 40, 40), 51.0)  # float32 pixels given to predict: scaled in a copy, not in place
+    assert th.equal(preprocess_entry(given, space, 1, True), th.full((1, 3, 40, 40), 0.2)) and th.all(given == 51.0)
 
 
 def test_discrete_observations_one_hot():

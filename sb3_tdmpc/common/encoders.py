@@ -83,19 +83,20 @@ def channels_last(images: th.Tensor) -> th.Tensor:
 def random_shift(images: th.Tensor, pad: int, generator: th.Generator | None = None) -> th.Tensor:
     """
     Random-shift augmentation (DrQ, used by TD-MPC2 for pixels): replicate-pad by ``pad`` pixels, then crop back to
-    the original size at a random offset per image.
+    the original size at a random offset per image. The crop is gathered in one pass, without the padded copy: row
+    ``i`` of an image cropped at row offset ``o`` is its row ``clamp(i + o - pad, 0, H - 1)`` (columns alike).
 
-    :param images: (N, C, H, W) float images
+    :param images: (N, C, H, W) images
     :param pad: maximum shift in pixels
     :param generator: random generator (None: global RNG)
-    :return: shifted images, same shape
+    :return: shifted images, same shape, a new tensor stored channels-last (:func:`channels_last`)
     """
     n, _, height, width = images.shape
-    padded = th.nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")
     offsets = th.randint(0, 2 * pad + 1, (n, 2), device=images.device, generator=generator)
-    # every crop as a view (N, C, 2 pad + 1, 2 pad + 1, H, W), then one crop per image: whole rows copied at a time
-    crops = padded.unfold(2, height, 1).unfold(3, width, 1)
-    return crops[th.arange(n, device=images.device), :, offsets[:, 0], offsets[:, 1]]
+    rows = (th.arange(height, device=images.device) + offsets[:, :1] - pad).clamp_(0, height - 1)  # (N, H)
+    cols = (th.arange(width, device=images.device) + offsets[:, 1:] - pad).clamp_(0, width - 1)  # (N, W)
+    picked = images[th.arange(n, device=images.device)[:, None, None], :, rows[:, :, None], cols[:, None, :]]
+    return picked.permute(0, 3, 1, 2)  # (N, H, W, C) gathered: the NCHW shape, channels-last in memory
 
 
 class PixelEncoder(nn.Module):
@@ -138,8 +139,10 @@ class PixelEncoder(nn.Module):
         leading_shape = images.shape[:-3]
         x = images.reshape(-1, *images.shape[-3:])
         if self.training and self.shift_pad > 0:
-            x = random_shift(x, self.shift_pad)
-        return self.convs(channels_last(x - 0.5)).view(*leading_shape, -1)
+            x = random_shift(x, self.shift_pad).sub_(0.5)  # centred in place: the shift made a new channels-last tensor
+        else:
+            x = channels_last(x - 0.5)
+        return self.convs(x).view(*leading_shape, -1)
 
 
 def official_tdmpc_shift_pad(observation_space: spaces.Box) -> int:

@@ -93,7 +93,8 @@ def preprocess_entry(obs: th.Tensor, space: spaces.Space, leading_dims: int, sca
     :return: (*leading, *shape) for Box, (*leading, features) otherwise
     """
     if isinstance(space, spaces.Box):
-        return obs.float() / 255.0 if scale_images else obs.float()
+        # images: one new float tensor scaled in place (the values of ``obs.float() / 255``, one pass over them less)
+        return obs.to(th.float32, copy=True).div_(255.0) if scale_images else obs.float()
     flat = obs.reshape(*obs.shape[:leading_dims], -1)
     if isinstance(space, spaces.Discrete):
         return F.one_hot(flat.long().squeeze(-1) - int(space.start), num_classes=int(space.n)).float()
