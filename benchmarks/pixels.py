@@ -50,6 +50,7 @@ class Episode:
     :param episode_return: its return
     :param first_of_run: whether it is the first episode of a run (its time holds the start: loading, and the rest of
         a continued run's seed-phase updates)
+    :param run: the index of its run in the chain (0: the first run)
     """
 
     start: int
@@ -57,6 +58,7 @@ class Episode:
     seconds: float
     episode_return: float
     first_of_run: bool
+    run: int = 0
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -95,14 +97,15 @@ def chain_episodes(chain: list[Path]) -> list[Episode]:
     :return: the finished episodes of all of them (an episode cut by the end of a run is not in its ``Monitor``)
     """
     episodes = []
-    for run in chain:
+    for run_index, run in enumerate(chain):
         monitors = sorted(run.glob("*.monitor.csv"))
         if len(monitors) != 1:
             raise ValueError(f"{run}: {len(monitors)} monitor files; the throughput is read from runs with one env")
         frame = pd.read_csv(monitors[0], skiprows=1)
         step, previous_time = run_start_step(run), 0.0
         for index, row in enumerate(frame.itertuples()):
-            episodes.append(Episode(step, step + int(row.l), float(row.t) - previous_time, float(row.r), index == 0))
+            seconds, first = float(row.t) - previous_time, index == 0
+            episodes.append(Episode(step, step + int(row.l), seconds, float(row.r), first, run_index))
             step, previous_time = step + int(row.l), float(row.t)
     return episodes
 
@@ -118,8 +121,9 @@ def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[i
     :param eval_steps: agent steps at which the run was evaluated
     :param eval_episodes: episodes per evaluation
     :param repeat: simulator steps per agent step (the env's action repeat)
-    :return: per phase the env steps per second and the episodes measured; seconds per evaluation episode (the time of
-        an episode holding an evaluation beyond that of a training episode of its length)
+    :return: per phase the env steps per second and the episodes measured, the training rate also per run of the
+        chain (None for a run without a training episode); seconds per evaluation episode (the time of an episode
+        holding an evaluation beyond that of a training episode of its length)
     """
 
     def holds(episode: Episode, step: int) -> bool:
@@ -148,6 +152,10 @@ def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[i
         "seed_phase_episodes": len(seed),
         "training_env_steps_per_s": training_rate,
         "training_episodes": len(training),
+        "training_env_steps_per_s_by_run": [
+            rate([episode for episode in training if episode.run == run])
+            for run in range(max((episode.run for episode in episodes), default=-1) + 1)
+        ],
         "eval_seconds_per_episode": eval_seconds,
         "evaluations_timed": len(with_eval) if eval_seconds is not None else 0,
     }

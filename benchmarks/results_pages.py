@@ -535,15 +535,16 @@ def pixels_page(name: str, result: Json) -> list[str]:
                 algo,
                 f"{number(speed['seed_phase_env_steps_per_s'])} ({speed['seed_phase_episodes']})",
                 f"{number(speed['training_env_steps_per_s'])} ({speed['training_episodes']})",
+                ", ".join(number(value) for value in speed["training_env_steps_per_s_by_run"]),
                 f"{number(speed['eval_seconds_per_episode'])} ({speed['evaluations_timed']})",
             ]
         )
+    columns = ["algorithm", "seed phase, env steps/s", "training, env steps/s", "training by run, env steps/s"]
     lines += [
-        "Throughput, from the runs' ``Monitor`` files (in brackets: the episodes, or evaluations, measured):",
+        "Throughput, from the runs' ``Monitor`` files (in brackets: the episodes, or evaluations, measured; by run: each"
+        " run of the chain, oldest first):",
         "",
-        *list_table(
-            ["algorithm", "seed phase, env steps/s", "training, env steps/s", "seconds per evaluation episode"], speed_rows
-        ),
+        *list_table([*columns, "seconds per evaluation episode"], speed_rows),
     ]
     return [*lines, *image(name, f"{result['env']} evaluations")]
 

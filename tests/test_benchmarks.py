@@ -668,6 +668,7 @@ def test_pixels_report_follows_continued_runs_and_times_each_phase(tmp_path, mon
     assert speed["seed_phase_env_steps_per_s"] == pytest.approx(20.0) and speed["seed_phase_episodes"] == 1
     # training: (30, 40] and (65, 75], 10 s each; (20, 30] holds the seed-phase updates, (55, 65] a run's start
     assert speed["training_env_steps_per_s"] == pytest.approx(2.0) and speed["training_episodes"] == 2
+    assert speed["training_env_steps_per_s_by_run"] == pytest.approx([2.0, 2.0])  # one such episode in each run
     # (40, 50] took 22 s, (75, 85] 16 s: 12 s and 6 s beyond a training episode, over 3 evaluation episodes each
     assert speed["eval_seconds_per_episode"] == pytest.approx(3.0) and speed["evaluations_timed"] == 2
     assert result["runs"]["sac"]["eval_returns"] == [7.0] and result["runs"]["sac"]["throughput"]["training_episodes"] == 0
