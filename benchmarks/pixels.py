@@ -164,14 +164,17 @@ def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[i
 def run_report(run: Path, env_id: str) -> dict:
     """:return: a run's chain, commands, evaluations, seed-phase returns and throughput"""
     chain = run_chain(run)
-    eval_steps, returns, eval_episodes = [], np.zeros(0), int(saved_yaml(run, "args.yml").get("eval_episodes") or 1)
-    # a continued run writes the evaluations of the runs it continues with its own, from its first evaluation on
-    evaluated = next((path for path in reversed(chain) if (path / "evaluations.npz").is_file()), None)
-    if evaluated is not None:
-        with np.load(evaluated / "evaluations.npz") as log:
-            eval_steps = [int(step) for step in log["timesteps"]]
-            returns = log["results"].mean(axis=1)
-            eval_episodes = int(log["results"].shape[1]) if len(eval_steps) else eval_episodes
+    eval_episodes = int(saved_yaml(run, "args.yml").get("eval_episodes") or 1)
+    # a continued run writes the evaluations of the run it continues with its own (none where that run has no
+    # evaluations.npz): the evaluations of the whole chain, a later run's where two hold the same step
+    by_step: dict[int, float] = {}
+    for path in chain:
+        if (path / "evaluations.npz").is_file():
+            with np.load(path / "evaluations.npz") as log:
+                by_step.update(zip(map(int, log["timesteps"]), log["results"].mean(axis=1).tolist(), strict=True))
+                eval_episodes = int(log["results"].shape[1]) if len(log["timesteps"]) else eval_episodes
+    eval_steps = sorted(by_step)
+    returns = np.array([by_step[step] for step in eval_steps])
     # the final models of the chain, newest first (a run still training has saved none yet)
     models = [path / f"{EnvironmentName(env_id)}.zip" for path in reversed(chain)]
     data = [model_data(model) for model in models if model.is_file()]

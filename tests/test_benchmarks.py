@@ -708,3 +708,18 @@ def test_pixels_report_of_a_continued_run_still_before_its_first_evaluation(tmp_
     assert report["eval_steps"] == [20] and report["eval_returns"] == [5.0]
     assert report["agent_steps"] == 40 and report["learning_starts"] == 20
     assert report["throughput"]["training_env_steps_per_s"] == pytest.approx(2.0)  # (30, 40] in 10 s
+
+
+def test_pixels_report_holds_the_evaluations_of_every_run_of_the_chain(tmp_path, monkeypatch):
+    """A run without evaluations between two with them (stopped before its first): the chain's evaluations, all of them."""
+    pixels = load_benchmark("pixels")
+    monkeypatch.chdir(tmp_path)
+    logs = Path("logs")
+    first = write_pixel_run(logs, "tdmpc2", 1, [(10, 1.0, 1.0), (10, 2.0, 2.0)], {"num_timesteps": 20, "learning_starts": 20})
+    np.savez(first / "evaluations", timesteps=[20], results=[[5.0] * 3], ep_lengths=[[10] * 3])
+    second = write_pixel_run(logs, "tdmpc2", 2, [(10, 0.0, 30.0)], {"num_timesteps": 30}, continues=first)
+    third = write_pixel_run(logs, "tdmpc2", 3, [(10, 0.0, 30.0)], {"num_timesteps": 40}, continues=second)
+    np.savez(third / "evaluations", timesteps=[40], results=[[8.0] * 3], ep_lengths=[[10] * 3])
+    pixels.main(["--algos", "tdmpc2", "-f", str(logs), "--output", "pixels.json"])
+    report = json.loads(Path("pixels.json").read_text())["runs"]["tdmpc2"]
+    assert report["eval_steps"] == [20, 40] and report["eval_returns"] == [5.0, 8.0]
