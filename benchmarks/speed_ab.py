@@ -83,19 +83,23 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=9, help="timed calls per run")
     parser.add_argument("--output", type=Path, default=Path("benchmarks/results/speed_ab.json"))
     args = parser.parse_args()
+    if args.trees[0].resolve() == args.trees[1].resolve():
+        parser.error(f"both trees are {args.trees[0]}: pass two different source trees.")
     for tree in args.trees:
         if not (tree / "sb3_tdmpc" / "__init__.py").is_file():
             parser.error(f"{tree} is not a source tree root: {tree / 'sb3_tdmpc' / '__init__.py'} does not exist.")
 
-    samples: dict[str, dict[str, list[float]]] = {str(t): {"plan": [], "update": []} for t in args.trees}
+    # per tree, "before" and "after" (the results file names the trees by commit, not by their paths on the machine)
+    roles = dict(zip(map(str, args.trees), ("before", "after"), strict=True))
+    samples: dict[str, dict[str, list[float]]] = {role: {"plan": [], "update": []} for role in roles.values()}
     for round_index in range(args.rounds):
         for tree in args.trees:
             report = run_tree(tree, args.size, args.repeats, args.env, args.fill)
             for name in ("plan", "update"):
-                samples[str(tree)][name] += report[name]
+                samples[roles[str(tree)]][name] += report[name]
             print(f"round {round_index + 1}/{args.rounds} {tree}: done", flush=True)
 
-    before, after = (samples[str(t)] for t in args.trees)
+    before, after = samples["before"], samples["after"]
     print(f"\n{args.env}, {report['policy']}, model size {args.size}: GEMM-GFLOP-equivalents per call")
     print("(time x GEMM throughput; lower is faster),")
     print("median [quartiles] over all calls of all rounds")

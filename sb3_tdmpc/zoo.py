@@ -51,6 +51,7 @@ from sb3_tdmpc import common
 from sb3_tdmpc.common.callbacks import MultitaskEvalCallback, WholeCheckpointCallback
 from sb3_tdmpc.envs import MULTITASK_GROUPS, make_multitask_vec_env, register_envs
 from sb3_tdmpc.envs.multitask import group_env_kwargs
+from sb3_tdmpc.run_folders import run_chain
 
 HYPERPARAMS_DIR = Path(__file__).parent / "zoo_hyperparams"
 DEFAULT_ALGO = "tdmpc2"
@@ -265,10 +266,23 @@ class TDMPCExperimentManager(ExperimentManager):
                 eval_freq=self.eval_freq,
                 deterministic=self.deterministic_eval,
             )
-            earlier = Path(self.trained_agent).parent / "evaluations.npz"
-            if self.continue_training and earlier.is_file():
+            earlier = self._continued_evaluations() if self.continue_training else None
+            if earlier is not None:
                 evaluation.continue_record(earlier)
             self.callbacks.append(evaluation)
+
+    def _continued_evaluations(self) -> Path | None:
+        """
+        :return: the evaluations.npz of the newest run in the chain of the continued model's run (``train -i`` one after
+            the other) that has one: a run stopped before its first evaluation writes none, and the one before it holds
+            the record up to there; None when no run of the chain has one
+        """
+        run = Path(self.trained_agent).parent
+        try:
+            chain = run_chain(run)
+        except (FileNotFoundError, ValueError):  # an earlier run of the chain moved or gone: its own record only
+            chain = [run]
+        return next((path / "evaluations.npz" for path in reversed(chain) if (path / "evaluations.npz").is_file()), None)
 
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> BaseAlgorithm:
         model = super()._load_pretrained_agent(hyperparams, env)  # with the replay_buffer.pkl beside the model

@@ -758,3 +758,17 @@ def test_trial_id_trains_with_that_trial_of_the_study_trial_0_included(tmp_path:
     for missing in (2, 5):
         with pytest.raises(ValueError, match=rf"--trial-id {missing}: study 'search' has no finished trial.*\[0, 1\]"):
             read(missing)
+
+
+def test_a_continued_run_keeps_the_evaluations_of_its_chain_past_a_run_without_any(tmp_path: Path):
+    # 60 steps evaluated at 40; continued for 10 (no evaluation, no evaluations.npz); continued again, evaluated at 80:
+    # its record holds 40 from the first run, found through the second run's args.yml
+    common = ["--algo", "tdmpc2", "--env", "Pendulum-v1", "-f", "logs", "--eval-freq", "40", "--eval-episodes", "1"]
+    common += ["--save-replay-buffer", *TDMPC2_TINY]
+    train(*common, "-n", "60", cwd=tmp_path)
+    runs = tmp_path / "logs" / "tdmpc2"
+    train(*common, "-n", "10", "-i", str(runs / "Pendulum-v1_1" / "Pendulum-v1.zip"), cwd=tmp_path)
+    assert not (runs / "Pendulum-v1_2" / "evaluations.npz").exists()
+    train(*common, "-n", "20", "-i", str(runs / "Pendulum-v1_2" / "Pendulum-v1.zip"), cwd=tmp_path)
+    with np.load(runs / "Pendulum-v1_3" / "evaluations.npz") as log:
+        assert list(log["timesteps"]) == [40, 80]
