@@ -783,6 +783,14 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
         """The settings besides ``policy_kwargs`` that change the networks, as named in a load error."""
         return ""
 
+    def _parameter_mismatch_hint(self, message: str) -> str:
+        """
+        A sentence on a known cause of a parameter mismatch (e.g. a model saved with an earlier architecture).
+
+        :param message: the error of ``load_state_dict``
+        """
+        return ""
+
     def set_parameters(
         self,
         load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, dict],
@@ -804,7 +812,7 @@ class TDMPCBase(ReplayIOMixin, OffPolicyAlgorithm):
             raise RuntimeError(
                 f"The saved parameters do not fit this model's networks: the architecture is set by policy_kwargs"
                 f"{self._architecture_settings()}, which must be those the parameters were saved with (do not override "
-                f"them in load()).\n{error}"
+                f"them in load()).{self._parameter_mismatch_hint(str(error))}\n{error}"
             ) from error
 
     def _excluded_save_params(self) -> list[str]:

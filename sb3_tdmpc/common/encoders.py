@@ -104,7 +104,8 @@ class PixelEncoder(nn.Module):
     TD-MPC2's pixel encoder body: random shift (by up to 3 pixels as in the official code, but in updates only: the
     official code also shifts the images it plans from), pixels centred to [-0.5, 0.5], then
     ``Conv(7, s2) -> ReLU -> Conv(5, s2) -> ReLU -> Conv(3, s2) -> ReLU -> Conv(3, s1)`` flattened. The world model
-    adds the normed SimNorm output block, so any image size maps to ``latent_dim``.
+    normalises these features with SimNorm (32 x 4 x 4 = 512 of 64x64 images: the latent, as the official encoder),
+    through a normed linear layer to ``latent_dim`` where their size differs.
 
     :param observation_space: channel-first image Box (SB3 transposes channel-last images)
     :param num_channels: channels of every conv layer

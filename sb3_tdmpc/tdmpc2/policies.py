@@ -176,6 +176,10 @@ class TDMPC2Policy(PlanningPolicy):
     :param planner_config: MPPI settings (an :class:`MPPIConfig` or its dict; the algorithm sets its own), saved with
         the policy so that ``policy.save()`` / ``TDMPC2Policy.load()`` plan alike
     :param num_channels: channels of the pixel encoder's conv layers (CnnPolicy)
+    :param encoder_projection: a normed linear layer between the encoder's features and the SimNorm latent (see
+        :class:`WorldModel`). None: the state and combined encoders have it; TD-MPC2's pixel encoder has none where its
+        features are the latent's size (64x64 images: 32 x 4 x 4 = 512 = ``latent_dim``, as the official encoder) and
+        one elsewhere (other image sizes or latent sizes)
     :param normalize_images: scale uint8 images to [0, 1] (CnnPolicy)
     :param optimizer_class: optimizer of the world model and of the policy prior
     :param optimizer_kwargs: extra arguments of the world-model optimizer (Adam/AdamW get ``fused=True`` unless
@@ -212,6 +216,7 @@ class TDMPC2Policy(PlanningPolicy):
         task_dim: int = 96,
         planner_config: MPPIConfig | dict[str, Any] | None = None,
         num_channels: int = 32,
+        encoder_projection: bool | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -246,6 +251,7 @@ class TDMPC2Policy(PlanningPolicy):
         self.episodic = episodic
         self.enc_lr_scale = enc_lr_scale
         self.num_channels = num_channels
+        self.encoder_projection = encoder_projection
         self.action_masks = action_masks
         self.task_dim = task_dim
         if self.multitask:
@@ -277,16 +283,19 @@ class TDMPC2Policy(PlanningPolicy):
             action_masks=self.action_masks,
             task_dim=self.task_dim,
             num_channels=self.num_channels,
+            encoder_projection=self.encoder_projection,
             pi_optimizer_kwargs=self.pi_optimizer_kwargs,
         )
         return data
 
     def _build(self, lr_schedule: Schedule, precision: str) -> None:
         encoder = self.make_encoder()
+        projection = self.encoder_projection
         self.world_model = WorldModel(
             encoder,
             encoder.out_dim,
             action_dim=int(np.prod(self.action_space.shape)),  # type: ignore[arg-type]
+            encoder_projection=self.projects_features(encoder.out_dim) if projection is None else projection,
             latent_dim=self.latent_dim,
             mlp_dim=self.mlp_dim,
             num_q=self.num_q,
@@ -410,6 +419,14 @@ class TDMPC2Policy(PlanningPolicy):
         std = prior.log_std.exp().clamp(self.planner_config.min_std, self.planner_config.max_std)
         return PriorAction(prior.action, prior.mean, std)
 
+    def projects_features(self, features: int) -> bool:
+        """
+        Whether the encoder's features pass a normed linear layer before SimNorm (``encoder_projection=None``).
+
+        :param features: the size of the encoder's output
+        """
+        return True
+
     def make_actor(self, vec_normalize: VecNormalize | None = None, device: th.device | str = "cpu") -> PriorActor:
         """
         The policy prior as a small self-contained ``torch.nn.Module`` for deployment (:class:`PriorActor`): raw
@@ -446,12 +463,20 @@ class TDMPC2MultiInputPolicy(TDMPC2Policy):
 
 
 class TDMPC2CnnPolicy(TDMPC2Policy):
-    """TD-MPC2 policy for image observations: TD-MPC2's conv encoder with random-shift augmentation."""
+    """
+    TD-MPC2 policy for image observations: TD-MPC2's conv encoder with random-shift augmentation, whose features are
+    the latent (SimNorm of the 512 conv features of 64x64 images; a normed linear layer to ``latent_dim`` first at
+    other sizes).
+    """
 
     policy_name: ClassVar[str] = "CnnPolicy"
 
     def make_encoder(self) -> PixelEncoder:
         return PixelEncoder(self.observation_space, self.num_channels)  # type: ignore[arg-type]
+
+    def projects_features(self, features: int) -> bool:
+        """The official pixel encoder's SimNorm acts on the conv features; other sizes need the linear layer."""
+        return features != self.latent_dim
 
 
 MlpPolicy = TDMPC2Policy

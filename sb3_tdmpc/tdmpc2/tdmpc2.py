@@ -623,3 +623,12 @@ class TDMPC2(TDMPCBase):
 
     def _architecture_settings(self) -> str:
         return f", by episodic (termination head: {self.episodic}) and by multitask (task embedding: {self.multitask})"
+
+    def _parameter_mismatch_hint(self, message: str) -> str:
+        if "Unexpected key(s)" in message and "world_model.encoder.1.0.0.weight" in message:
+            return (
+                " The saved model has a normed linear layer between its encoder's features and the latent "
+                "(encoder_projection=True), which this model has not: load it with custom_objects={'policy_kwargs': "
+                "{..., 'encoder_projection': True}}, its saved policy_kwargs with that entry."
+            )
+        return ""

@@ -53,6 +53,9 @@ class WorldModel(nn.Module):
     :param encoder: network mapping (preprocessed) observations to ``encoder_out_dim`` features; the world model
         adds the SimNorm output block to ``latent_dim``
     :param encoder_out_dim: feature size produced by ``encoder``
+    :param encoder_projection: the SimNorm output block is a normed linear layer from ``encoder_out_dim`` to
+        ``latent_dim`` (``Linear -> LayerNorm -> SimNorm``, the last layer of TD-MPC2's state encoder); False: SimNorm
+        of the encoder's features themselves, as TD-MPC2's pixel encoder (``encoder_out_dim`` must be ``latent_dim``)
     :param action_dim: action dimension
     :param latent_dim: latent state size
     :param mlp_dim: hidden width of dynamics, reward, termination, policy prior and Q heads
@@ -78,6 +81,7 @@ class WorldModel(nn.Module):
         encoder: nn.Module,
         encoder_out_dim: int,
         action_dim: int,
+        encoder_projection: bool = True,
         latent_dim: int = 512,
         mlp_dim: int = 512,
         num_q: int = 5,
@@ -100,6 +104,11 @@ class WorldModel(nn.Module):
             raise ValueError(f"latent_dim={latent_dim} must be a multiple of simnorm_dim={simnorm_dim}.")
         if num_bins < 2:
             raise ValueError(f"num_bins={num_bins}: the distributional heads need at least 2 bins.")
+        if not encoder_projection and encoder_out_dim != latent_dim:
+            raise ValueError(
+                f"encoder_projection=False needs encoder features of latent_dim={latent_dim}, got {encoder_out_dim}: "
+                "pass encoder_projection=True for a normed linear layer between them."
+            )
         if not vmin < vmax:
             raise ValueError(f"vmin={vmin} must be below vmax={vmax} (the range of the bins, in symlog space).")
         self.action_dim = action_dim
@@ -123,7 +132,12 @@ class WorldModel(nn.Module):
         # what every network reads besides its own input: the task embedding, in multitask mode
         z_dim = latent_dim + self.task_dim
         hidden = [mlp_dim, mlp_dim]
-        self.encoder = nn.Sequential(encoder, mlp(encoder_out_dim, [], latent_dim, output_activation=SimNorm(simnorm_dim)))
+        latent_block = (
+            mlp(encoder_out_dim, [], latent_dim, output_activation=SimNorm(simnorm_dim))
+            if encoder_projection
+            else SimNorm(simnorm_dim)
+        )
+        self.encoder = nn.Sequential(encoder, latent_block)
         self.dynamics = mlp(z_dim + action_dim, hidden, latent_dim, output_activation=SimNorm(simnorm_dim))
         self.reward_head = mlp(z_dim + action_dim, hidden, num_bins)
         self.termination_head = mlp(z_dim, hidden, 1) if episodic else None
