@@ -155,6 +155,19 @@ def test_graph_q_scale_update_moves_as_eager_and_holds_on_a_skipped_step():
     assert world_model.q_scale.item() == pytest.approx(1.5 + 0.25 * (1.0 - 1.5), rel=1e-6)
 
 
+@pytest.fixture
+def one_torch_thread():
+    """
+    One torch thread, as every test worker of the suite has: the eager and the graph path then run the same kernels,
+    while with several threads their convolutions may split their sums apart, and the round-off can tip the plan's
+    draw of an elite among near ties.
+    """
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
 @pytest.mark.parametrize(
     ("setting", "path"),
     [
@@ -168,7 +181,7 @@ def test_graph_q_scale_update_moves_as_eager_and_holds_on_a_skipped_step():
         ("tdmpc-pixels", "compiled"),
     ],
 )
-def test_graph_path_equals_eager_multitask_bfloat16_and_pixels(setting, path):
+def test_graph_path_equals_eager_multitask_bfloat16_and_pixels(setting, path, one_torch_thread):
     """
     Updates agree to round-off (bfloat16's rounding reaches 1e-3 in 50 updates); plans of the same weights agree (two
     models whose weights differ by round-off may plan apart: the elites are a discrete choice). ``compiled``: the same
