@@ -161,8 +161,28 @@ def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[i
     }
 
 
+def training_returns(episodes: list[Episode], learning_starts: int, block: int) -> list[dict]:
+    """
+    The returns of the training episodes (those after the seed phase, acting with training's exploration), by block
+    of agent steps.
+
+    :param episodes: the run's episodes (:func:`chain_episodes`)
+    :param learning_starts: agent steps of random actions before the first update
+    :param block: agent steps per block; an episode counts in the block its last step is in
+    :return: per block with episodes, its first and last agent step, the mean return and the episodes
+    """
+    by_block: dict[int, list[float]] = {}
+    for episode in episodes:
+        if episode.start >= learning_starts:
+            by_block.setdefault((episode.end - 1) // block, []).append(episode.episode_return)
+    return [
+        {"from": index * block, "to": (index + 1) * block, "mean": round(float(np.mean(values)), 1), "episodes": len(values)}
+        for index, values in sorted(by_block.items())
+    ]
+
+
 def run_report(run: Path, env_id: str) -> dict:
-    """:return: a run's chain, commands, evaluations, seed-phase returns and throughput"""
+    """:return: a run's chain, commands, evaluations, seed-phase and training returns, and throughput"""
     chain = run_chain(run)
     eval_episodes = int(saved_yaml(run, "args.yml").get("eval_episodes") or 1)
     # a continued run writes the evaluations of the run it continues with its own (none where that run has no
@@ -184,6 +204,7 @@ def run_report(run: Path, env_id: str) -> dict:
     steps = int(model_data(models[0]).get("num_timesteps", finished)) if models[0].is_file() else finished
     repeat = compare.run_action_repeat(run, env_id)
     seed_returns = [episode.episode_return for episode in episodes if episode.end <= learning_starts]
+    block = int(saved_yaml(run, "args.yml").get("eval_freq") or 0) or 2500
     return {
         "runs": [compare.portable_path(path, path.parents[1]) for path in chain],
         "commands": [command for command in map(run_command, chain) if command],
@@ -195,6 +216,7 @@ def run_report(run: Path, env_id: str) -> dict:
         "eval_returns": [round(float(value), 1) for value in returns],
         "eval_episodes": eval_episodes,
         "seed_phase_returns": seed_returns,
+        "training_returns": training_returns(episodes, learning_starts, block),
         "throughput": throughput(episodes, learning_starts, eval_steps, eval_episodes, repeat),
     }
 

@@ -520,6 +520,21 @@ def pixels_page(name: str, result: Json) -> list[str]:
             f"{random['episodes']} episodes, highest {number(random['max'])}.",
             "",
         ]
+    blocks = sorted({(row["from"], row["to"]) for report in runs.values() for row in report.get("training_returns", [])})
+    if blocks:
+        cells: dict[str, dict[tuple[int, int], str]] = {algo: {} for algo in runs}
+        for algo, report in runs.items():
+            for row in report.get("training_returns", []):
+                cells[algo][(row["from"], row["to"])] = f"{number(row['mean'])} ({row['episodes']})"
+        lines += [
+            "Training episodes after the seed phase (acting with training's exploration): mean return by block of agent"
+            " steps, the episodes ending in it in brackets.",
+            "",
+            *list_table(
+                ["algorithm", *(f"{start + 1:,}-{end:,}" for start, end in blocks)],
+                [[algo, *(cells[algo].get(key, "n/a") for key in blocks)] for algo in runs],
+            ),
+        ]
     paper = result.get("published")
     if paper:
         lines += [

@@ -639,14 +639,14 @@ def test_pixels_report_follows_continued_runs_and_times_each_phase(tmp_path, mon
         logs,
         "tdmpc2",
         1,
-        [(10, 1.0, 5.0), (10, 3.0, 6.0), (10, 0.0, 50.0), (10, 0.0, 60.0), (10, 0.0, 82.0)],
+        [(10, 1.0, 5.0), (10, 3.0, 6.0), (10, 4.0, 50.0), (10, 0.0, 60.0), (10, 0.0, 82.0)],
         {"num_timesteps": 55, "learning_starts": 20},
     )
     second = write_pixel_run(
         logs,
         "tdmpc2",
         2,
-        [(10, 0.0, 100.0), (10, 0.0, 110.0), (10, 0.0, 126.0)],
+        [(10, 0.0, 100.0), (10, 6.0, 110.0), (10, 0.0, 126.0)],
         {"num_timesteps": 85, "learning_starts": 20},
         continues=first,
     )
@@ -663,6 +663,13 @@ def test_pixels_report_follows_continued_runs_and_times_each_phase(tmp_path, mon
     )
     assert report["eval_steps"] == [40, 80] and report["eval_returns"] == [0.0, 300.0] and report["agent_steps"] == 85
     assert report["seed_phase_returns"] == [1.0, 3.0] and report["action_repeat"] == 2
+    # training episodes by block of eval_freq = 40 agent steps: (20, 30] and (30, 40]; (40, 50], (55, 65], (65, 75]; (75, 85]
+    assert report["training_returns"] == [
+        {"from": 0, "to": 40, "mean": 2.0, "episodes": 2},
+        {"from": 40, "to": 80, "mean": 2.0, "episodes": 3},
+        {"from": 80, "to": 120, "mean": 0.0, "episodes": 1},
+    ]
+    assert result["runs"]["sac"]["training_returns"] == [{"from": 0, "to": 40, "mean": 4.0, "episodes": 1}]
     speed = report["throughput"]
     # seed phase: the second episode only (the first holds the run's start), 10 agent steps = 20 env steps in 1 s
     assert speed["seed_phase_env_steps_per_s"] == pytest.approx(20.0) and speed["seed_phase_episodes"] == 1
@@ -680,6 +687,9 @@ def test_pixels_report_follows_continued_runs_and_times_each_phase(tmp_path, mon
     pages = load_benchmark("results_pages")
     page = "\n".join(pages.pixels_page("pixels_finger-spin-pixels", result))
     assert "40 (80)" in page and "     - 300" in page and "mean return 2 over 2 episodes, highest 3" in page
+    training = page[page.index("Training episodes after the seed phase") :]
+    assert "     - 1-40\n     - 41-80\n     - 81-120\n   * - tdmpc2\n     - 2 (2)\n     - 2 (3)\n     - 0 (1)" in training
+    assert "   * - sac\n     - 4 (1)\n     - n/a\n     - n/a" in training
     pages.plot_pixels(result, tmp_path / "pixels.png")
     assert (tmp_path / "pixels.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
