@@ -169,14 +169,20 @@ def training_returns(episodes: list[Episode], learning_starts: int, block: int) 
     :param episodes: the run's episodes (:func:`chain_episodes`)
     :param learning_starts: agent steps of random actions before the first update
     :param block: agent steps per block; an episode counts in the block its last step is in
-    :return: per block with episodes, its first and last agent step, the mean return and the episodes
+    :return: per block with episodes, its bounds (agent steps), the mean return, the episodes and their returns
     """
     by_block: dict[int, list[float]] = {}
     for episode in episodes:
         if episode.start >= learning_starts:
             by_block.setdefault((episode.end - 1) // block, []).append(episode.episode_return)
     return [
-        {"from": index * block, "to": (index + 1) * block, "mean": round(float(np.mean(values)), 1), "episodes": len(values)}
+        {
+            "from": index * block,
+            "to": (index + 1) * block,
+            "mean": round(float(np.mean(values)), 1),
+            "episodes": len(values),
+            "returns": values,
+        }
         for index, values in sorted(by_block.items())
     ]
 

@@ -665,11 +665,11 @@ def test_pixels_report_follows_continued_runs_and_times_each_phase(tmp_path, mon
     assert report["seed_phase_returns"] == [1.0, 3.0] and report["action_repeat"] == 2
     # training episodes by block of eval_freq = 40 agent steps: (20, 30] and (30, 40]; (40, 50], (55, 65], (65, 75]; (75, 85]
     assert report["training_returns"] == [
-        {"from": 0, "to": 40, "mean": 2.0, "episodes": 2},
-        {"from": 40, "to": 80, "mean": 2.0, "episodes": 3},
-        {"from": 80, "to": 120, "mean": 0.0, "episodes": 1},
+        {"from": 0, "to": 40, "mean": 2.0, "episodes": 2, "returns": [4.0, 0.0]},
+        {"from": 40, "to": 80, "mean": 2.0, "episodes": 3, "returns": [0.0, 0.0, 6.0]},
+        {"from": 80, "to": 120, "mean": 0.0, "episodes": 1, "returns": [0.0]},
     ]
-    assert result["runs"]["sac"]["training_returns"] == [{"from": 0, "to": 40, "mean": 4.0, "episodes": 1}]
+    assert result["runs"]["sac"]["training_returns"] == [{"from": 0, "to": 40, "mean": 4.0, "episodes": 1, "returns": [4.0]}]
     speed = report["throughput"]
     # seed phase: the second episode only (the first holds the run's start), 10 agent steps = 20 env steps in 1 s
     assert speed["seed_phase_env_steps_per_s"] == pytest.approx(20.0) and speed["seed_phase_episodes"] == 1
