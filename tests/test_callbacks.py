@@ -93,6 +93,24 @@ def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class):
     assert recorder.updates == ([200, 400, 400] if callback_class is EvalAfterUpdatesCallback else [0, 0, 200])
 
 
+def test_an_evaluation_due_in_the_seed_phase_measures_the_untrained_model(tmp_path):
+    # A seed phase of two Pendulum episodes: the episode under way at 200 (the one beginning there) ends at 400 with no
+    # update (SB3 trains once num_timesteps > 400), so the evaluation due at 200 runs then, on the untrained model, as
+    # the official TD-MPC loop evaluates in its seed phase; the one due at 400 follows the burst of 400 updates.
+    model = TDMPC2(
+        "MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=400, train_freq=(1, "episode"), gradient_steps=-1)
+    )
+    recorder = UpdatesAtEvaluation()
+    evaluation = EvalAfterUpdatesCallback(
+        model.get_env(), eval_freq=200, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=recorder
+    )
+    model.learn(600, callback=evaluation)
+    with np.load(tmp_path / "evaluations.npz") as log:
+        np.testing.assert_array_equal(log["timesteps"], [200, 400, 600])
+    assert recorder.steps == [200, 400, 600]
+    assert recorder.updates == [0, 400, 400]
+
+
 class StoppedInTheBurst(TDMPC2):
     """Gets a Ctrl-C after 100 updates of its seed-phase burst (once)."""
 

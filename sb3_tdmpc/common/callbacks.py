@@ -46,10 +46,12 @@ class EvalAfterUpdatesCallback(EvalCallback):
     SB3's ``EvalCallback``, with the official TD-MPC protocol where the model updates after each episode
     (``train_freq=(n, "episode")``): an evaluation due at step ``S`` (a multiple of ``eval_freq``) then runs after the
     updates of the episode under way at ``S``, i.e. at the start of the first rollout after an update past ``S`` (or at
-    the end of training). The official TD-MPC loop evaluates this way, after the training episode that begins at the
-    evaluation step; SB3's ``EvalCallback`` would evaluate before that episode's updates, so at the end of the seed
-    phase (SB3 trains once ``num_timesteps > learning_starts``) a model that has not been updated at all. Where the
-    model updates every ``n`` steps, the evaluation runs at its step, as SB3's.
+    the end of training); where no update follows that episode (it ends in the seed phase: SB3 trains once
+    ``num_timesteps > learning_starts``), at its end, with the model as it is. The official TD-MPC loop evaluates this
+    way, after the training episode that begins at the evaluation step and its updates, if any (so an evaluation due
+    in the seed phase measures the untrained model); SB3's ``EvalCallback`` would evaluate before that episode's
+    updates, so at the end of the seed phase a model that has not been updated at all. Where the model updates every
+    ``n`` steps, the evaluation runs at its step, as SB3's.
 
     Either way an evaluation is recorded (``evaluations.npz``, the log, the printout) at the step at which it was due,
     as the official code labels its evaluations, and a model that goes on learning (``learn(reset_num_timesteps=False)``)
@@ -140,7 +142,9 @@ class EvalAfterUpdatesCallback(EvalCallback):
         continue_training = True
         while self._pending and continue_training:
             model_calls, num_timesteps, updates = self._pending[0]
-            if updated_only and not (self.num_timesteps > num_timesteps and self.model._n_updates > updates):
+            if updated_only and not (
+                self.num_timesteps > num_timesteps and (self.model._n_updates > updates or self._in_seed_phase())
+            ):
                 break
             continue_training = self._evaluate_as_due((model_calls, num_timesteps))
             self._pending.pop(0)
@@ -148,6 +152,10 @@ class EvalAfterUpdatesCallback(EvalCallback):
                 self._pending.clear()
             self._store_pending()
         return continue_training
+
+    def _in_seed_phase(self) -> bool:
+        """:return: whether no update followed the episode just ended (SB3 trains once ``num_timesteps > learning_starts``)"""
+        return self.model.num_timesteps <= self.model.learning_starts
 
     def _on_rollout_start(self) -> None:
         # Updates after episodes: the evaluations whose episode has been updated on. Updates every step: an evaluation
