@@ -72,13 +72,25 @@ def test_a_ctrl_c_during_a_checkpoint_keeps_its_replay_buffer(tmp_path, callback
     assert whole == (callback_class is WholeCheckpointCallback)  # SB3's callback stops after the model's file
 
 
-@pytest.mark.parametrize("callback_class", [EvalCallback, EvalAfterUpdatesCallback])
-def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class):
-    # Updates after each Pendulum episode (200 steps), the seed phase one episode: the burst of 200 updates follows the
-    # second episode (SB3 trains once num_timesteps > learning_starts), then 200 updates per episode.
-    model = TDMPC2(
-        "MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=200, train_freq=(1, "episode"), gradient_steps=-1)
-    )
+@pytest.mark.parametrize(
+    "callback_class, learning_starts, updates_at_evaluations",
+    [
+        # SB3's EvalCallback evaluates inside the rollout, before the updates of the episode it closes.
+        (EvalCallback, 200, [0, 0, 200]),
+        # After the updates of the episode under way at the evaluation step: the one ending at 400 (the burst) for 200,
+        # the one ending at 600 for 400 and 600 (at the end of training).
+        (EvalAfterUpdatesCallback, 200, [200, 400, 400]),
+        # A seed phase of two episodes: the episode under way at 200 ends at 400 with no update (SB3 trains once
+        # num_timesteps > 400), so the evaluation due at 200 runs then, on the untrained model, as the official TD-MPC
+        # loop evaluates in its seed phase; the one due at 400 follows the burst of 400 updates.
+        (EvalAfterUpdatesCallback, 400, [0, 400, 400]),
+    ],
+)
+def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class, learning_starts, updates_at_evaluations):
+    # Updates after each Pendulum episode (200 steps): the burst of learning_starts updates follows the first episode
+    # that ends past learning_starts, then 200 updates per episode.
+    kwargs = small_kwargs(learning_starts=learning_starts, train_freq=(1, "episode"), gradient_steps=-1)
+    model = TDMPC2("MlpPolicy", "Pendulum-v1", **kwargs)
     recorder = UpdatesAtEvaluation()
     evaluation = callback_class(
         model.get_env(), eval_freq=200, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=recorder
@@ -87,28 +99,7 @@ def test_evaluation_after_the_updates_of_its_step(tmp_path, callback_class):
     with np.load(tmp_path / "evaluations.npz") as log:
         np.testing.assert_array_equal(log["timesteps"], [200, 400, 600])  # recorded at the steps they were due
     assert recorder.steps == [200, 400, 600]
-    # after the updates of the episode under way at the evaluation step: the one ending at 400 (the burst) for 200,
-    # the one ending at 600 for 400 and 600 (at the end of training); SB3's EvalCallback evaluates inside the rollout,
-    # before the updates of the episode it closes
-    assert recorder.updates == ([200, 400, 400] if callback_class is EvalAfterUpdatesCallback else [0, 0, 200])
-
-
-def test_an_evaluation_due_in_the_seed_phase_measures_the_untrained_model(tmp_path):
-    # A seed phase of two Pendulum episodes: the episode under way at 200 (the one beginning there) ends at 400 with no
-    # update (SB3 trains once num_timesteps > 400), so the evaluation due at 200 runs then, on the untrained model, as
-    # the official TD-MPC loop evaluates in its seed phase; the one due at 400 follows the burst of 400 updates.
-    model = TDMPC2(
-        "MlpPolicy", "Pendulum-v1", **small_kwargs(learning_starts=400, train_freq=(1, "episode"), gradient_steps=-1)
-    )
-    recorder = UpdatesAtEvaluation()
-    evaluation = EvalAfterUpdatesCallback(
-        model.get_env(), eval_freq=200, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=recorder
-    )
-    model.learn(600, callback=evaluation)
-    with np.load(tmp_path / "evaluations.npz") as log:
-        np.testing.assert_array_equal(log["timesteps"], [200, 400, 600])
-    assert recorder.steps == [200, 400, 600]
-    assert recorder.updates == [0, 400, 400]
+    assert recorder.updates == updates_at_evaluations
 
 
 class StoppedInTheBurst(TDMPC2):
