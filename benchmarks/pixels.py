@@ -110,29 +110,43 @@ def chain_episodes(chain: list[Path]) -> list[Episode]:
     return episodes
 
 
-def throughput(episodes: list[Episode], learning_starts: int, eval_steps: list[int], eval_episodes: int, repeat: int) -> dict:
+def throughput(
+    episodes: list[Episode],
+    learning_starts: int,
+    eval_steps: list[int],
+    eval_episodes: int,
+    repeat: int,
+    after_episodes: bool = False,
+) -> dict:
     """
     Environment steps per second of a run's episodes, by phase. An evaluation at step ``E`` runs inside the episode
     that holds agent step ``E + 1`` (the callback runs after step ``E``, after the ``Monitor`` has recorded an
-    episode ending there), as do the seed-phase updates of the TD-MPC family after step ``learning_starts``.
+    episode ending there), as do the seed-phase updates of the TD-MPC family after step ``learning_starts``; where the
+    model updates after episodes (``after_episodes``), both run after that episode, inside the next one's time.
 
     :param episodes: the run's episodes (:func:`chain_episodes`)
     :param learning_starts: agent steps of random actions before the first update
     :param eval_steps: agent steps at which the run was evaluated
     :param eval_episodes: episodes per evaluation
     :param repeat: simulator steps per agent step (the env's action repeat)
+    :param after_episodes: whether the run's model updates after episodes (``train_freq`` in episodes)
     :return: per phase the env steps per second and the episodes measured, the training rate also per run of the
         chain (None for a run without a training episode); seconds per evaluation episode (the time of an episode
         holding an evaluation beyond that of a training episode of its length)
     """
 
     def holds(episode: Episode, step: int) -> bool:
+        if after_episodes:  # the episode after the one holding step + 1, i.e. the one holding its end
+            holding = next((other for other in episodes if other.start <= step < other.end), None)
+            step = holding.end if holding is not None else step
         return episode.start <= step < episode.end
 
     seed = [episode for episode in episodes if episode.end <= learning_starts and not episode.first_of_run]
     training, with_eval = [], []
     for episode in episodes:
-        if episode.first_of_run or episode.end <= learning_starts or holds(episode, learning_starts):
+        # the episode holding learning_starts + 1 has no updates before it where they follow episodes: not a training one
+        seed_end = episode.start <= learning_starts < episode.end
+        if episode.first_of_run or episode.end <= learning_starts or seed_end or holds(episode, learning_starts):
             continue
         evaluations = sum(holds(episode, step) for step in eval_steps)
         (training if evaluations == 0 else with_eval if evaluations == 1 else []).append(episode)
@@ -187,6 +201,12 @@ def training_returns(episodes: list[Episode], learning_starts: int, block: int) 
     ]
 
 
+def updates_after_episodes(run: Path) -> bool:
+    """:return: whether a run's model updated after episodes (its saved ``train_freq`` in episodes)"""
+    train_freq = saved_yaml(run, "config.yml").get("train_freq")
+    return isinstance(train_freq, list | tuple) and len(train_freq) == 2 and train_freq[1] == "episode"
+
+
 def run_report(run: Path, env_id: str) -> dict:
     """:return: a run's chain, commands, evaluations, seed-phase and training returns, and throughput"""
     chain = run_chain(run)
@@ -223,7 +243,7 @@ def run_report(run: Path, env_id: str) -> dict:
         "eval_episodes": eval_episodes,
         "seed_phase_returns": seed_returns,
         "training_returns": training_returns(episodes, learning_starts, block),
-        "throughput": throughput(episodes, learning_starts, eval_steps, eval_episodes, repeat),
+        "throughput": throughput(episodes, learning_starts, eval_steps, eval_episodes, repeat, updates_after_episodes(run)),
     }
 
 

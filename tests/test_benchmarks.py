@@ -733,3 +733,16 @@ def test_pixels_report_holds_the_evaluations_of_every_run_of_the_chain(tmp_path,
     pixels.main(["--algos", "tdmpc2", "-f", str(logs), "--output", "pixels.json"])
     report = json.loads(Path("pixels.json").read_text())["runs"]["tdmpc2"]
     assert report["eval_steps"] == [20, 40] and report["eval_returns"] == [5.0, 8.0]
+
+
+def test_pixels_throughput_where_updates_follow_episodes():
+    # Episodes of 100 agent steps, 1 s each with no update; learning_starts 200: updating after episodes, the burst
+    # (1000 s) follows the episode ending at 300 and lands in the time of the one ending at 400, an evaluation due at
+    # 400 (50 s) in that of the one ending at 600; the training episodes after them take 11 s (100 updates).
+    pixels = load_benchmark("pixels")
+    seconds = [1, 1, 1, 1011, 11, 61, 11]
+    episodes = [pixels.Episode(100 * i, 100 * (i + 1), s, 0.0, i == 0, 0) for i, s in enumerate(seconds)]
+    speed = pixels.throughput(episodes, 200, [400], 1, 2, after_episodes=True)
+    assert speed["training_env_steps_per_s"] == pytest.approx(2 * 200 / 22)  # the episodes ending at 500 and 700
+    assert speed["eval_seconds_per_episode"] == pytest.approx(50)
+    assert speed["seed_phase_env_steps_per_s"] == pytest.approx(2 * 100 / 1)  # the second episode (the first is a run's)
